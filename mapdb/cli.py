@@ -1,0 +1,278 @@
+"""The `mapdb` command line: a thin click layer over the library.
+
+Commands parse options, call one library function and print. Heavy modules (torch, faiss, h5py) are
+imported inside the commands so `mapdb --help` stays instant. Every `MapdbError` becomes one line on
+stderr and exit status 1; Ctrl-C exits 130 without a traceback.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import sys
+from pathlib import Path
+
+import click
+
+from mapdb import __version__
+from mapdb.errors import MapdbError
+
+logger = logging.getLogger("mapdb")
+
+
+def configure_logging(verbosity: int) -> None:
+    level = max(logging.DEBUG, logging.WARNING - 10 * verbosity)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger("mapdb")
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+
+
+def clean_errors(fn):
+    """Turn library errors into one clean line and a non-zero exit."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except MapdbError as exc:
+            raise click.ClickException(str(exc)) from None
+        except KeyboardInterrupt:
+            click.echo("interrupted: the partial output is kept; run the same command again to resume",
+                       err=True)
+            sys.exit(130)
+
+    return wrapper
+
+
+def _floats(text: str | None) -> list[float] | None:
+    if text is None:
+        return None
+    try:
+        vals = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated numbers, got {text!r}") from None
+    if not vals or any(v <= 0 for v in vals):
+        raise click.BadParameter(f"expected positive numbers, got {text!r}")
+    return vals
+
+
+def _ints(text: str | None) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated band numbers, got {text!r}") from None
+
+
+device_opt = click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu",
+                          show_default=True, help="Torch device for the networks.")
+threads_opt = click.option("--threads", type=int, default=None,
+                           help="Torch CPU threads (default: torch's choice).")
+overwrite_opt = click.option("--overwrite", is_flag=True, help="Replace an existing output.")
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("-v", "--verbose", count=True, help="More logging (-vv for debug).")
+@click.option("-q", "--quiet", count=True, help="Less logging.")
+@click.version_option(__version__, prog_name="mapdb")
+def main(verbose: int, quiet: int) -> None:
+    """mapdb: offline map packs and visual localization for GNSS-denied drones."""
+    configure_logging(1 + verbose - quiet)
+
+
+@main.command()
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--output", "pack", required=True, type=click.Path(path_type=Path),
+              help="Pack file to write (.h5).")
+@click.option("--crs", default=None, help="Working CRS, e.g. EPSG:32615 (default: UTM of the centre).")
+@click.option("--gsd", default=None, help="Ground resolution(s) in m/px, e.g. 0.5,1,2 "
+              "(default: the input's native resolution, rounded).")
+@click.option("--tile-px", type=int, default=512, show_default=True, help="Tile side in pixels.")
+@click.option("--overlap", type=float, default=0.5, show_default=True, help="Tile overlap, 0..0.9.")
+@click.option("--min-valid", type=float, default=0.5, show_default=True,
+              help="Skip tiles with a smaller valid-pixel fraction.")
+@click.option("--bands", default=None, help="RGB band numbers, e.g. 3,2,1 (default 1,2,3).")
+@click.option("--preset", default="xfeat", show_default=True, help="Model preset (see `mapdb weights`).")
+@click.option("--weights", type=click.Path(path_type=Path), default=None,
+              help="Backbone weights file for presets whose weights the user supplies (DINOv2).")
+@click.option("--index", "index_kind", type=click.Choice(["auto", "flat", "ivfpq"]), default="auto",
+              show_default=True, help="FAISS index: exact inner product, or IVF-PQ for large packs.")
+@click.option("--batch-size", type=int, default=8, show_default=True)
+@threads_opt
+@device_opt
+@overwrite_opt
+@clean_errors
+def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, weights, index_kind,
+          batch_size, threads, device, overwrite):
+    """Build a pack from GeoTIFF mosaics (or VRTs).
+
+    \b
+    Examples:
+      $ mapdb build ortho.tif -o area.h5
+      $ mapdb build a.tif b.tif -o area.h5 --gsd 0.5,1,2 --crs EPSG:32633
+    """
+    from mapdb.build import build as run_build
+    from mapdb.pack import format_info, info
+
+    out = run_build(list(inputs), pack, crs=crs, gsd=_floats(gsd), tile_px=tile_px, overlap=overlap,
+                    min_valid=min_valid, bands=_ints(bands), preset=preset, weights=weights,
+                    index=index_kind, batch_size=batch_size, threads=threads, device=device,
+                    overwrite=overwrite)
+    click.echo(format_info(info(out)))
+
+
+@main.command()
+@click.argument("pack", type=click.Path(path_type=Path))
+@click.argument("flight", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "fixes", required=True, type=click.Path(path_type=Path),
+              help="fixes.csv to write.")
+@click.option("--geojson", type=click.Path(path_type=Path), default=None, help="Also write a GeoJSON track.")
+@click.option("--kml", type=click.Path(path_type=Path), default=None, help="Also write a KML track.")
+@click.option("--top-k", type=int, default=None, help="Candidates verified per frame (1 = the paper).")
+@click.option("--gsd", type=float, default=None, help="Frame ground resolution override, m/px.")
+@click.option("--min-inliers", type=int, default=None, help="Inliers needed for an ok fix.")
+@click.option("--rotations", type=int, default=None, help="Rotations swept when the yaw is unknown.")
+@click.option("--coarse", type=click.Choice(["sascm", "none"]), default=None,
+              help="Coarse matching (none = fine matching on the whole tile).")
+@click.option("--head", type=click.Path(path_type=Path), default=None,
+              help="Trained SASCM 4D-conv head weights (default: training-free SoftMNN).")
+@click.option("--profile", is_flag=True, help="Per-stage milliseconds in fixes.csv and a summary.")
+@threads_opt
+@device_opt
+@overwrite_opt
+@clean_errors
+def query(pack, flight, fixes, geojson, kml, top_k, gsd, min_inliers, rotations, coarse, head, profile,
+          threads, device, overwrite):
+    """Localize every frame of FLIGHT (a folder of photos or a flight CSV) against PACK.
+
+    \b
+    Examples:
+      $ mapdb query area.h5 photos/ -o fixes.csv --geojson track.geojson
+      $ mapdb query area.h5 flight.csv -o fixes.csv --top-k 1 --profile
+    """
+    from mapdb.query import format_summary
+    from mapdb.query import query as run_query
+
+    conf = {k: v for k, v in dict(top_k=top_k, gsd=gsd, min_inliers=min_inliers, rotations=rotations,
+                                  coarse=coarse, head=head).items() if v is not None}
+    result = run_query(pack, flight, fixes, geojson=geojson, kml=kml, conf=conf, profile=profile,
+                       threads=threads, device=device, overwrite=overwrite)
+    click.echo(format_summary(result, profile=profile))
+
+
+@main.command("eval")
+@click.argument("fixes", type=click.Path(path_type=Path))
+@click.argument("flights", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--json", "json_out", type=click.Path(path_type=Path), default=None,
+              help="Write the metrics as JSON.")
+@click.option("--plots", type=click.Path(path_type=Path), default=None,
+              help="Directory for track, CDF and error-along-track plots.")
+@click.option("--map", "map_path", type=click.Path(path_type=Path), default=None,
+              help="GeoTIFF or pack to draw under the tracks.")
+@clean_errors
+def eval_cmd(fixes, flights, json_out, plots, map_path):
+    """Score FIXES (fixes.csv) against the ground truth of FLIGHT (folder or CSV).
+
+    \b
+    Examples:
+      $ mapdb eval fixes.csv photos/ --json metrics.json --plots plots/
+    """
+    from mapdb.evaluate import evaluate_files, format_metrics
+
+    metrics = evaluate_files(fixes, list(flights), json_out=json_out, plots_dir=plots, map_path=map_path)
+    click.echo(format_metrics(metrics))
+
+
+@main.command()
+@click.argument("geotiff", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(path_type=Path),
+              help="Folder for the frames and flight.csv.")
+@click.option("--pattern", type=click.Choice(["straight", "lawnmower", "random"]), default="lawnmower",
+              show_default=True)
+@click.option("--length-m", type=float, default=None, help="Trajectory length (default: fits the map).")
+@click.option("--frames", "n_frames", type=int, default=None, help="Number of frames.")
+@click.option("--alt", "alt_m", default="120", show_default=True,
+              help="Altitude AGL in m, or MIN:MAX for a varying altitude.")
+@click.option("--hfov", type=float, default=60.0, show_default=True, help="Horizontal FOV, degrees.")
+@click.option("--size", default="640x480", show_default=True, help="Image size WxH.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@overwrite_opt
+@clean_errors
+def simulate(geotiff, out_dir, pattern, length_m, n_frames, alt_m, hfov, size, seed, overwrite):
+    """Render the frames a downward camera would see over GEOTIFF, with ground truth.
+
+    \b
+    Examples:
+      $ mapdb simulate later_date.tif -o flight/ --pattern lawnmower --alt 100:140 --seed 1
+    """
+    from mapdb.simulate import simulate as run_simulate
+
+    try:
+        w, h = (int(v) for v in size.lower().split("x"))
+        alt = tuple(float(v) for v in alt_m.split(":"))
+    except ValueError:
+        raise click.BadParameter("expected --size WxH and --alt M or MIN:MAX") from None
+    csv_path = run_simulate(geotiff, out_dir, pattern=pattern, length_m=length_m, n_frames=n_frames,
+                            alt_m=alt if len(alt) > 1 else alt[0], hfov_deg=hfov, size=(w, h),
+                            seed=seed, overwrite=overwrite)
+    click.echo(f"wrote {csv_path}")
+
+
+@main.command("info")
+@click.argument("pack", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@clean_errors
+def info_cmd(pack, as_json):
+    """Summarize a pack: area, tiles, levels, size per km², models."""
+    from mapdb.pack import format_info, info
+
+    data = info(pack)
+    click.echo(json.dumps(data, indent=2, default=str) if as_json else format_info(data))
+
+
+@main.command()
+@click.argument("pack", type=click.Path(path_type=Path))
+@clean_errors
+def verify(pack):
+    """Recompute every checksum and check the index against the descriptors."""
+    from mapdb.pack import verify as run_verify
+
+    problems = run_verify(pack)
+    if problems:
+        for p in problems:
+            click.echo(f"FAIL {p}", err=True)
+        raise click.ClickException(f"{pack}: {len(problems)} problem(s); rebuild the pack")
+    click.echo(f"{pack}: OK")
+
+
+@main.command()
+@clean_errors
+def weights():
+    """List the weight files mapdb knows and whether each is present."""
+    from mapdb.weights import list_weights
+
+    for w in list_weights():
+        state = "present" if w["present"] else "MISSING"
+        click.echo(f"{w['name']:<22} {state:<8} {w['path'] or '-'}")
+        if not w["present"]:
+            click.echo(f"{'':<22} obtain: {w['obtain']}")
+
+
+@main.command()
+@click.option("-o", "--workdir", type=click.Path(path_type=Path), default=Path("demo_out"),
+              show_default=True, help="Where the sample pack, flight and fixes go.")
+@threads_opt
+@clean_errors
+def demo(workdir, threads):
+    """Build a pack from sample_maps/, fly a simulated flight over it, localize and score it."""
+    from mapdb.demo import run_demo
+
+    run_demo(workdir, threads=threads, echo=click.echo)
+
+
+if __name__ == "__main__":
+    main()
