@@ -1,0 +1,210 @@
+"""SASCM math on random tensors: correlation, SoftMNN, 4D conv, symmetric filter, assignment."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from mapdb import coarse
+from mapdb.errors import InputError, WeightsError
+from mapdb.models import load_model, sascm
+
+
+def naive_conv4d(x, w, b):
+    """Reference 4D conv: sum over every kernel offset of a shifted slice times the tap matrix."""
+    bs, ci, *s = x.shape
+    co, _, k = w.shape[:3]
+    p = k // 2
+    xp = F.pad(x, (p,) * 8)
+    out = torch.zeros(bs, co, *s, dtype=x.dtype)
+    for o in np.ndindex(k, k, k, k):
+        sl = xp[:, :, o[0]:o[0] + s[0], o[1]:o[1] + s[1], o[2]:o[2] + s[2], o[3]:o[3] + s[3]]
+        out += torch.einsum("oi,bi...->bo...", w[(slice(None), slice(None)) + o], sl)
+    return out if b is None else out + b.view(1, -1, 1, 1, 1, 1)
+
+
+def test_correlation_equals_loop():
+    g = torch.Generator().manual_seed(0)
+    fa, fb = torch.randn(2, 5, 3, 4, generator=g), torch.randn(2, 5, 4, 2, generator=g)
+    s = coarse.correlation_4d(fa, fb)
+    assert s.shape == (2, 3, 4, 4, 2)
+    for b, i, j, k, l in np.ndindex(*s.shape):
+        u, v = fa[b, :, i, j], fb[b, :, k, l]
+        assert s[b, i, j, k, l] == pytest.approx(float(u @ v / (u.norm() * v.norm())), abs=1e-6)
+    with pytest.raises(InputError):
+        coarse.correlation_4d(fa, torch.randn(2, 4, 3, 3))
+
+
+def test_soft_mnn_permutation_is_fixed_point():
+    perm = torch.randperm(12, generator=torch.Generator().manual_seed(1))
+    p = torch.eye(12)[perm].view(3, 4, 2, 6)
+    assert torch.equal(coarse.soft_mnn(p[None]), p[None])
+    assert torch.allclose(coarse.soft_mnn(p), p)
+
+
+def test_soft_mnn_values_and_negative_clamp():
+    g = torch.Generator().manual_seed(2)
+    s = torch.rand(1, 3, 3, 4, 4, generator=g) * 2 - 1
+    out = coarse.soft_mnn(s)
+    sp = s.clamp(min=0)
+    i, j, k, l = 1, 2, 3, 0
+    ref = sp[0, i, j, k, l] ** 3 / (sp[0, :, :, k, l].max() * sp[0, i, j].max())
+    assert out[0, i, j, k, l] == pytest.approx(float(ref), rel=1e-5)
+    assert (out >= 0).all() and (out <= sp + 1e-6).all()
+    assert torch.isfinite(coarse.soft_mnn(torch.zeros(2, 2, 2, 2))).all()  # eps-safe
+    assert (coarse.soft_mnn(-torch.ones(2, 2, 2, 2)) == 0).all()
+
+
+CONV_CASES = [((4, 5, 3, 6), 1, 1, 3), ((3, 4, 5, 4), 2, 4, 3), ((5, 3, 4, 4), 3, 16, 3),
+              ((3, 4, 3, 3), 5, 4, 3), ((6, 5, 6, 5), 2, 1, 5), ((1, 2, 2, 1), 1, 2, 3)]
+
+
+@pytest.mark.parametrize("impl", ["conv4d", "_conv4d_stacked2d", "_conv4d_stacked3d",
+                                  "_conv4d_conv3d_loop"])
+@pytest.mark.parametrize("shape,cin,cout,k", CONV_CASES)
+def test_conv4d_equals_naive(shape, cin, cout, k, impl):
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(2, cin, *shape, generator=g)
+    w = torch.randn(cout, cin, k, k, k, k, generator=g) * 0.1
+    b = torch.randn(cout, generator=g)
+    ref = naive_conv4d(x.double(), w.double(), b.double()).float()
+    fn = getattr(coarse, impl)
+    out = fn(x, w, b)
+    assert out.shape == ref.shape
+    assert torch.allclose(out, ref, atol=1e-5, rtol=1e-5)
+    assert torch.allclose(fn(x, w, None), ref - b.view(1, -1, 1, 1, 1, 1), atol=1e-5)
+
+
+def test_conv4d_rejects_even_kernel():
+    with pytest.raises(InputError):
+        coarse.conv4d(torch.rand(1, 1, 3, 3, 3, 3), torch.rand(1, 1, 2, 2, 2, 2))
+
+
+def test_symmetric_filter_commutes_with_swap():
+    torch.manual_seed(4)
+    net = sascm.load(pretrained=False, channels=(4, 1))
+    s = coarse.soft_mnn(torch.rand(1, 4, 5, 3, 6))
+    m = coarse.symmetric_filter(net, s)
+    mt = coarse.symmetric_filter(net, coarse.transpose_4d(s))
+    assert m.shape == s.shape and mt.shape == (1, 3, 6, 4, 5)
+    assert torch.allclose(mt, coarse.transpose_4d(m), atol=1e-6)
+    assert coarse.symmetric_filter(net, s[:, None]).shape == (1, 1, 4, 5, 3, 6)
+
+
+def planted(ha=4, wa=5, hb=6, wb=7, seed=5):
+    """A random 4D tensor with a planted one-to-one map of A cells onto distinct B cells."""
+    g = torch.Generator().manual_seed(seed)
+    m = torch.rand(ha, wa, hb, wb, generator=g) * 0.5
+    target = torch.randperm(hb * wb, generator=g)[: ha * wa]
+    for a, t in enumerate(target.tolist()):
+        m[a // wa, a % wa, t // wb, t % wb] = 1.0
+    return m, target
+
+
+def test_assign_recovers_planted_correspondence():
+    m, target = planted()
+    out = coarse.assign(m[None, None], temperature=0.1)
+    assert out["matches"].shape == (20, 4) and out["scores"].shape == (20,)
+    ia = out["matches"][:, 0] * 5 + out["matches"][:, 1]
+    ib = out["matches"][:, 2] * 7 + out["matches"][:, 3]
+    assert torch.equal(ia, torch.arange(20)) and torch.equal(ib, target)
+    assert torch.equal(out["a_to_b"][..., 0] * 7 + out["a_to_b"][..., 1], target.view(4, 5))
+    assert ((out["scores"] > 0) & (out["scores"] <= 1)).all()
+    assert torch.allclose(out["values"], torch.ones(20))
+    # scores follow eqs. 8-9: product of the two softmax probabilities at the match
+    p = torch.softmax(m.view(20, 42) / 0.1, 0)[0, target[0]] * \
+        torch.softmax(m.view(20, 42) / 0.1, 1)[0, target[0]]
+    assert out["scores"][0] == pytest.approx(float(p), rel=1e-5)
+    # a B cell claimed by no A cell as its best is not a mutual match
+    assert coarse.assign(torch.zeros(2, 2, 2, 2))["matches"].shape[1] == 4
+
+
+def translation_matches(ha, wa, shift, keep=None):
+    rows = [(i, j, i + shift[0], j + shift[1]) for i in range(ha) for j in range(wa)
+            if keep is None or keep(i, j)]
+    return np.array(rows, np.int64).reshape(-1, 4)
+
+
+def test_center_region_planted_translation():
+    ha, wa, hb, wb, shift = 9, 11, 20, 24, (4, 7)
+    mt = translation_matches(ha, wa, shift)
+    rng = np.random.default_rng(6)
+    out_ = rng.choice(len(mt), 20, replace=False)
+    mt[out_, 2:] = rng.integers(0, [hb, wb], (20, 2))  # 20 % outliers
+    r = coarse.center_region(mt, np.ones(len(mt)), (ha, wa), (hb, wb), radius=1)
+    assert r["center_b"] == pytest.approx((4 + 4, 5 + 7), abs=0.26)
+    assert r["support"] >= len(mt) - 20 and 0 < r["score"] <= 1
+    r0, c0, r1, c1 = r["region_a"]
+    assert (r0 + r1 - 1) / 2 == pytest.approx(4, abs=0.5) and (c0 + c1 - 1) / 2 == pytest.approx(5)
+    b0, d0, b1, d1 = r["region_b"]
+    assert (b1 - b0, d1 - d0) == (r1 - r0 + 2, c1 - c0 + 2)
+    assert (b0 + b1 - 1) / 2 == pytest.approx(8, abs=0.5) and (d0 + d1 - 1) / 2 == pytest.approx(12)
+
+
+def test_center_region_without_or_with_wrong_centre_matches():
+    ha, wa, hb, wb, shift = 8, 8, 16, 16, (3, 2)
+    far = translation_matches(ha, wa, shift, keep=lambda i, j: abs(i - 3.5) > 2 or abs(j - 3.5) > 2)
+    r = coarse.center_region(far, np.ones(len(far)), (ha, wa), (hb, wb))
+    assert r["method"] == "consensus" and r["center_b"] == pytest.approx((6.5, 5.5))
+    wrong = np.array([[3, 3, 12, 12], [4, 4, 13, 13]])  # centre cells matched far away
+    mt = np.concatenate([far, wrong])
+    r = coarse.center_region(torch.from_numpy(mt), torch.ones(len(mt)), (ha, wa), (hb, wb))
+    assert r["method"] == "consensus" and r["center_b"] == pytest.approx((6.5, 5.5))
+    good = translation_matches(ha, wa, shift)
+    r = coarse.center_region(good, np.ones(len(good)), (ha, wa), (hb, wb))
+    assert r["method"] == "centre" and r["support"] == len(good)
+    empty = coarse.center_region(np.zeros((0, 4)), np.zeros(0), (ha, wa), (hb, wb))
+    assert empty["center_b"] is None and empty["support"] == 0 and empty["region_b"] is None
+
+
+def shifted_maps(c=32, ha=12, wa=12, hb=24, wb=24, shift=(5, 9), noise=0.3, seed=7):
+    g = torch.Generator().manual_seed(seed)
+    fb = torch.randn(c, hb, wb, generator=g)
+    fa = fb[:, shift[0]:shift[0] + ha, shift[1]:shift[1] + wa].clone()
+    return fa + noise * torch.randn(fa.shape, generator=g), fb
+
+
+def test_coarse_match_finds_shift():
+    fa, fb = shifted_maps()
+    r = coarse.coarse_match(fa, fb[None])
+    assert r["center_b"] == pytest.approx((5 + 5.5, 9 + 5.5), abs=0.3)
+    assert r["n_mutual"] == len(r["matches"]) >= 100 and r["matches"].dtype == np.int64
+    assert r["support"] >= 100 and r["score"] > 0.5
+    unrelated = torch.randn(32, 24, 24, generator=torch.Generator().manual_seed(9))
+    other = coarse.coarse_match(fa, unrelated)
+    assert other["score"] < 0.1 * r["score"]  # the score re-ranks: an unrelated tile scores low
+    assert coarse.cells_to_px(r["region_b"], 16)[2] - coarse.cells_to_px(r["region_b"], 16)[0] == \
+        16 * (r["region_b"][3] - r["region_b"][1])
+    assert coarse.cell_to_px(r["center_b"], 16) == pytest.approx((16 * 15, 16 * 11), abs=6)
+
+
+def test_coarse_match_with_head_is_well_formed():
+    torch.manual_seed(8)
+    fa, fb = shifted_maps(ha=6, wa=6, hb=9, wb=9, shift=(2, 1))
+    head = load_model("sascm", pretrained=False)
+    r = coarse.coarse_match(fa, fb, head=head)
+    assert r["matches"].shape == (r["n_mutual"], 4) and r["scores"].shape == (r["n_mutual"],)
+    assert set(r) >= {"center_b", "support", "score", "region_a", "region_b", "method"}
+    with pytest.raises(InputError):
+        coarse.coarse_match(fa[None, None], fb)
+
+
+def test_sascm_load_roundtrip(tmp_path):
+    torch.manual_seed(10)
+    net = sascm.load(pretrained=False, channels=(4, 1))
+    x = torch.rand(1, 1, 3, 3, 4, 4)
+    path = tmp_path / "head.pt"
+    torch.save(net.state_dict(), path)
+    again = sascm.load(weights=path, channels=(4, 1))
+    assert torch.equal(again(x), net(x)) and not again.training
+    torch.save({"conf": {"channels": (4, 1)}, "state_dict": net.state_dict()}, path)
+    assert torch.equal(sascm.load(weights=path)(x), net(x))
+    torch.save(net.state_dict(), path)
+    with pytest.raises(WeightsError):
+        sascm.load(weights=path)  # default channels (16, 16, 1) do not fit the file
+    with pytest.raises(WeightsError):
+        sascm.load(weights=tmp_path / "missing.pt")
+    with pytest.raises(InputError):
+        sascm.NeighbourhoodConsensus(channels=(4, 2))
