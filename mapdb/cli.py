@@ -140,13 +140,15 @@ def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, we
               help="Coarse matching (none = fine matching on the whole tile).")
 @click.option("--head", type=click.Path(path_type=Path), default=None,
               help="Trained SASCM 4D-conv head weights (default: training-free SoftMNN).")
+@click.option("--weights", type=click.Path(path_type=Path), default=None,
+              help="Backbone weights file, for packs built with user-supplied weights (DINOv2).")
 @click.option("--profile", is_flag=True, help="Per-stage milliseconds in fixes.csv and a summary.")
 @threads_opt
 @device_opt
 @overwrite_opt
 @clean_errors
-def query(pack, flight, fixes, geojson, kml, top_k, gsd, min_inliers, rotations, coarse, head, profile,
-          threads, device, overwrite):
+def query(pack, flight, fixes, geojson, kml, top_k, gsd, min_inliers, rotations, coarse, head, weights,
+          profile, threads, device, overwrite):
     """Localize every frame of FLIGHT (a folder of photos or a flight CSV) against PACK.
 
     \b
@@ -158,7 +160,7 @@ def query(pack, flight, fixes, geojson, kml, top_k, gsd, min_inliers, rotations,
     from mapdb.query import query as run_query
 
     conf = {k: v for k, v in dict(top_k=top_k, gsd=gsd, min_inliers=min_inliers, rotations=rotations,
-                                  coarse=coarse, head=head).items() if v is not None}
+                                  coarse=coarse, head=head, weights=weights).items() if v is not None}
     result = run_query(pack, flight, fixes, geojson=geojson, kml=kml, conf=conf, profile=profile,
                        threads=threads, device=device, overwrite=overwrite)
     click.echo(format_summary(result, profile=profile))

@@ -285,8 +285,10 @@ def center_region(matches: Union[np.ndarray, torch.Tensor], scores: Union[np.nda
     hyps = [("centre", hypothesis(near))] if near.any() else []
     hyps.append(("consensus", hypothesis(sc > 0)))
     method, h = max(hyps, key=lambda mh: sc[support(mh[1])].sum())  # max keeps the first on ties
-    inl = support(h)
+    inl = support(h) & (sc > 0)
     sel = inl & near if (inl & near).any() else inl
+    if sc[sel].sum() <= 0:
+        return out
     center = (pred[sel] * sc[sel, None]).sum(0) / sc[sel].sum()
     size_b = tuple(int(np.ceil((region_a[2 + d] - region_a[d]) * scale)) + 2 * margin
                    for d in range(2))

@@ -273,6 +273,8 @@ def working_crs(mosaics: Sequence[MosaicInfo], crs: Optional[str] = None) -> CRS
         if not geo.is_metric(out):
             raise InputError(f"--crs {crs!r}: not a projected CRS in metres; use a UTM zone, "
                              "e.g. EPSG:32633")
+        if mosaics:
+            _check_area_of_use(out, crs, mosaics)
         return out
     if not mosaics:
         raise InputError("no input rasters given; pass at least one GeoTIFF or VRT")
@@ -283,6 +285,24 @@ def working_crs(mosaics: Sequence[MosaicInfo], crs: Optional[str] = None) -> CRS
     out = geo.utm_crs((w + e) / 2, (s + n) / 2)
     logger.info("working CRS %s (UTM zone of the inputs' centre)", geo.crs_name(out))
     return out
+
+
+def _check_area_of_use(out: CRS, name: str, mosaics: Sequence[MosaicInfo],
+                       margin_deg: float = 6.0) -> None:
+    """A projected CRS far outside its area of use distorts tiles beyond any use: refuse it."""
+    aou = geo.to_pyproj(out).area_of_use
+    if aou is None:
+        return
+    w = min(m.bounds_lonlat[0] for m in mosaics)
+    s = min(m.bounds_lonlat[1] for m in mosaics)
+    e = max(m.bounds_lonlat[2] for m in mosaics)
+    n = max(m.bounds_lonlat[3] for m in mosaics)
+    if (w > aou.east + margin_deg or e < aou.west - margin_deg or s > aou.north + margin_deg
+            or n < aou.south - margin_deg):
+        best = geo.crs_name(geo.utm_crs((w + e) / 2, (s + n) / 2))
+        raise GeorefError(f"--crs {name}: inputs do not overlap its area of use "
+                          f"({aou.west:.0f}..{aou.east:.0f} E, {aou.south:.0f}..{aou.north:.0f} N); "
+                          f"leave --crs out or use {best}")
 
 
 def native_gsd(mosaics: Sequence[MosaicInfo], crs) -> float:

@@ -1,0 +1,296 @@
+"""`mapdb build`: GeoTIFF mosaics -> a self-contained pack.
+
+The pipeline is a short composition of the stages: tiling plans and reads tiles (rasterio), the
+backbone extracts global and dense features (torch), the pack stores everything (h5py), and the
+index is built over the global descriptors (faiss). Reading the next tiles runs in a background
+thread so the backbone is rarely idle.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import hashlib
+import io
+import json
+import logging
+import os
+import queue
+import threading
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from pprint import pformat
+from typing import Iterator, Optional, Sequence
+
+import numpy as np
+
+from mapdb import __version__
+from mapdb.errors import NoSpaceError, PackError, PackExistsError
+from mapdb.types import Tile
+
+logger = logging.getLogger(__name__)
+
+JPEG_QUALITY = 90  # tile imagery; fine matching at 0.5 m/px is insensitive above ~85
+
+
+def partial_path(pack: Path) -> Path:
+    return pack.with_name(pack.name + ".partial")
+
+
+def check_output(pack: Path, overwrite: bool) -> None:
+    """Refuse to clobber, and fail early on a directory that is missing or not writable."""
+    parent = pack.parent if str(pack.parent) else Path(".")
+    if not parent.is_dir():
+        raise PackError(f"{pack}: directory {parent} does not exist; create it or choose another -o path")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise PackError(f"{pack}: directory {parent} is not writable; choose another -o path")
+    if pack.exists() and not overwrite:
+        raise PackExistsError(f"{pack} exists; pass --overwrite to replace it")
+
+
+def encode_jpeg(array: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    # Fixed encoder settings keep the bytes identical between an interrupted and a full build.
+    Image.fromarray(array).save(buf, format="JPEG", quality=quality, subsampling=0, optimize=False)
+    return buf.getvalue()
+
+
+def keep_tile(tile: Tile, min_valid: float, source_valid_px: Optional[float]) -> bool:
+    """A tile is kept when at least `min_valid` of it is valid, or, for a mosaic smaller than a
+    tile, when it holds at least `min_valid` of the whole source's valid area."""
+    valid = tile.valid_fraction
+    if valid >= min_valid:
+        return True
+    if source_valid_px and valid > 0:
+        return valid * tile.spec.size ** 2 >= min_valid * source_valid_px
+    return False
+
+
+def _prefetch(it: Iterator, depth: int = 16) -> Iterator:
+    """Run `it` in a background thread (rasterio releases the GIL while it reads and warps)."""
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    done = object()
+    stop = threading.Event()
+
+    def worker():
+        try:
+            for item in it:
+                q.put(item)
+                if stop.is_set():
+                    return
+            q.put(done)
+        except BaseException as exc:  # re-raised in the consumer
+            q.put(exc)
+
+    t = threading.Thread(target=worker, daemon=True)
+    t.start()
+    try:
+        while True:
+            item = q.get()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        # The caller closes the rasters next and GDAL crashes when a dataset is closed under a read
+        # in another thread: wait for the worker (draining unblocks a put on a full queue).
+        while t.is_alive():
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                t.join(timeout=0.05)
+
+
+def fingerprint(conf: dict) -> str:
+    return hashlib.sha256(json.dumps(conf, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
+          gsd: Optional[list[float]] = None, tile_px: int = 512, overlap: float = 0.5,
+          min_valid: float = 0.5, bands: Optional[list[int]] = None, preset: str = "xfeat",
+          weights: Optional[Path] = None, index: str = "auto", batch_size: int = 8,
+          threads: Optional[int] = None, device: str = "cpu", overwrite: bool = False,
+          bounds_lonlat: Optional[tuple] = None, jpeg_quality: int = JPEG_QUALITY,
+          progress: bool = True, pretrained: bool = True) -> Path:
+    """Build `pack` from `inputs`; resumes `pack.partial` when a previous run was interrupted.
+
+    Returns the path of the finished pack.
+    """
+    from mapdb import extract, geo, tiling
+    from mapdb import index as faiss_index
+    from mapdb.pack import PackWriter
+    from mapdb.weights import file_sha256
+
+    pack = Path(pack)
+    inputs = [Path(p) for p in inputs]
+    check_output(pack, overwrite)
+    if not 0 <= overlap < 1:
+        raise PackError(f"--overlap must be in [0, 1), got {overlap}")
+    if tile_px < 64 or tile_px % 32:
+        raise PackError(f"--tile-px must be a multiple of 32 and >= 64, got {tile_px}")
+
+    mosaics = [tiling.open_mosaic(p, bands) for p in inputs]
+    wcrs = tiling.working_crs(mosaics, crs)
+    gsds = sorted(gsd) if gsd else [tiling.native_gsd(mosaics, wcrs)]
+    specs = tiling.plan_tiles(mosaics, wcrs, gsds, tile_px, overlap, bounds_lonlat)
+    model, minfo = extract.load_backbone(preset, weights, device=device, pretrained=pretrained)
+    extract.set_threads(threads)
+
+    input_records = [{"path": str(m.path), "sha256": file_sha256(m.path), "crs": geo.crs_name(m.crs),
+                      "bounds_lonlat": list(m.bounds_lonlat), "width": m.width, "height": m.height,
+                      "bands": list(m.bands)} for m in mosaics]
+    build_args = {"crs": crs, "gsd": gsds, "tile_px": tile_px, "overlap": overlap,
+                  "min_valid": min_valid, "bands": bands, "preset": preset, "index": index,
+                  "batch_size": batch_size, "bounds_lonlat": bounds_lonlat,
+                  "jpeg_quality": jpeg_quality}
+    dense_cells = tile_px // minfo["dense_stride"]
+    manifest = {
+        "mapdb_version": __version__,
+        "crs_wkt": wcrs.to_wkt(),
+        "crs": geo.crs_name(wcrs),
+        "levels": gsds,
+        "tile_px": tile_px,
+        "overlap": overlap,
+        "min_valid": min_valid,
+        "preset": preset,
+        "models": {"backbone": {k: minfo[k] for k in
+                                ("backbone", "weights_name", "weights_sha256", "global_dim",
+                                 "dense_dim", "dense_stride")}},
+        "build_args": build_args,
+        "inputs": input_records,
+        "jpeg_quality": jpeg_quality,
+        "area_km2": float(sum(m.valid_area_m2 for m in mosaics) / 1e6),
+    }
+    fp = fingerprint(manifest)  # inputs' sha256 are in the manifest
+    logger.info("build %s\n%s", pack, pformat(build_args))
+    logger.info("%d tile candidates over %d level(s) %s m/px in %s", len(specs), len(gsds), gsds,
+                manifest["crs"])
+
+    part = partial_path(pack)
+    try:
+        writer = PackWriter.open(part, manifest, tile_px=tile_px, global_dim=minfo["global_dim"],
+                                 dense_shape=(dense_cells, dense_cells, minfo["dense_dim"]),
+                                 fingerprint=fp)
+    except OSError as exc:
+        raise _os_error(exc, part) from None
+    start = writer.last_candidate + 1
+    if writer.committed:
+        logger.warning("resuming %s: %d tiles already built", part, writer.committed)
+
+    source_valid_px = {}
+    for spec in specs:
+        key = (spec.source, spec.level)
+        if key not in source_valid_px:
+            source_valid_px[key] = mosaics[spec.source].valid_area_m2 / spec.gsd ** 2
+
+    todo = specs[start:]
+    bar = _progress(total=len(specs), initial=start, enabled=progress)
+    kept_this_run = 0
+    t0 = time.perf_counter()
+    try:
+        with tiling.TileReader(mosaics, wcrs, gsds, tile_px) as reader:
+            def tiles():
+                for spec in todo:
+                    yield spec, reader.read(spec)
+
+            batch: list[tuple[int, Tile]] = []
+            # closing(): the prefetch thread stops before the reader closes, on any exit
+            with contextlib.closing(_prefetch(tiles())) as items:
+                for spec, tile in items:
+                    bar.update(1)
+                    if keep_tile(tile, min_valid, source_valid_px[(spec.source, spec.level)]):
+                        batch.append((spec.index, tile))
+                    if len(batch) == batch_size:
+                        _write_batch(writer, model, batch, wcrs, device, jpeg_quality)
+                        kept_this_run += len(batch)
+                        batch = []
+                        rate = kept_this_run / (time.perf_counter() - t0)
+                        bar.set_postfix_str(f"{rate:.1f} tiles/s")
+            if batch:
+                _write_batch(writer, model, batch, wcrs, device, jpeg_quality)
+                kept_this_run += len(batch)
+    except OSError as exc:
+        writer.close()
+        raise _os_error(exc, part) from None
+    except BaseException:
+        writer.close()
+        raise
+    finally:
+        bar.close()
+
+    n = writer.committed
+    if n == 0:
+        writer.close()
+        part.unlink(missing_ok=True)
+        raise PackError(f"{pack}: no tile has at least {min_valid:.0%} valid pixels; lower --min-valid "
+                        f"or check the inputs' nodata/alpha")
+    desc = writer.read_global()
+    idx = faiss_index.build_index(desc, index)
+    update = {"created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+              "counts": {"tiles": n, "candidates": len(specs), "skipped_invalid": len(specs) - n},
+              "index": {"kind": faiss_index.index_kind(idx), "ntotal": int(idx.ntotal)}}
+    try:
+        writer.finalize(update, faiss_index.serialize(idx), faiss_index.index_kind(idx))
+    except OSError as exc:
+        writer.close()
+        raise _os_error(exc, part) from None
+    os.replace(part, pack)
+    logger.info("wrote %s: %d tiles (%d skipped below %.0f%% valid)", pack, n, len(specs) - n,
+                100 * min_valid)
+    return pack
+
+
+def _write_batch(writer, model, batch: list[tuple[int, Tile]], crs, device: str, quality: int) -> None:
+    from mapdb import extract, geo
+
+    tiles = [t for _, t in batch]
+    feats = extract.extract_batch(model, np.stack([t.array for t in tiles]), device=device)
+    t = [tl.transform for tl in tiles]
+    writer.append({
+        "transform": np.array([[a.a, a.b, a.c, a.d, a.e, a.f] for a in t], np.float64),
+        "bounds": np.array([tl.spec.bounds for tl in tiles], np.float64),
+        "lonlat": np.stack([geo.tile_lonlat_polygon(tl.spec, crs) for tl in tiles]).astype(np.float64),
+        "level": np.array([tl.spec.level for tl in tiles], np.int16),
+        "source": np.array([tl.spec.source for tl in tiles], np.int16),
+        "grid": np.array([[tl.spec.grid_row, tl.spec.grid_col] for tl in tiles], np.int32),
+        "valid": np.array([tl.valid_fraction for tl in tiles], np.float32),
+        "candidate": np.array([i for i, _ in batch], np.int64),
+        "global": feats["global"].astype(np.float32),
+        "dense": feats["dense"].astype(np.float16),
+        "jpeg": [encode_jpeg(tl.array, quality) for tl in tiles],
+        "mask": np.stack([tl.mask for tl in tiles]),
+    })
+
+
+def _os_error(exc: OSError, path: Path) -> PackError:
+    if isinstance(exc, PackError):
+        return exc
+    if exc.errno == errno.ENOSPC or "No space left" in str(exc):
+        return NoSpaceError(f"no space left on device writing {path}; free space and run the same "
+                            f"command again to resume")
+    return PackError(f"cannot write {path}: {exc}")
+
+
+class _NoBar:
+    def update(self, n):
+        pass
+
+    def set_postfix_str(self, s):
+        pass
+
+    def close(self):
+        pass
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    if not enabled:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="tile", desc="build", leave=False,
+                disable=not logging.getLogger("mapdb").isEnabledFor(logging.INFO))

@@ -1,0 +1,112 @@
+"""Frame preparation: bring a camera frame to a pack level's ground resolution, north-up.
+
+The yaw in a flight log is a prior, not a fact (DJI photos of one pass can face the other way from
+what their XMP says), so this module produces an ordered list of rotation hypotheses: the prior
+first, its opposite next, then an even sweep. The query verifies each and keeps the best.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """A frame resampled to `gsd` m/px and rotated by `yaw_deg` to (hypothetically) north-up."""
+
+    image: np.ndarray  # (H, W, 3) uint8
+    mask: np.ndarray  # (H, W) bool, True inside the rotated frame
+    gsd: float  # m/px of `image`
+    level: int  # pack level whose gsd this is
+    yaw_deg: float  # heading of the original image's top, clockwise from north, as hypothesised
+    center: tuple[float, float]  # (x, y) px in `image` of the original image centre
+
+
+def nearest_level(frame_gsd: float, levels: Sequence[float]) -> int:
+    """The pack level closest to the frame's ground resolution, in log scale."""
+    return int(np.argmin([abs(math.log(frame_gsd / g)) for g in levels]))
+
+
+def yaw_hypotheses(prior: Optional[float], n_sweep: int) -> list[float]:
+    """Rotation hypotheses in the order they are tried: prior, prior+180, then an even sweep.
+
+    Without a prior the sweep starts at north. Angles are normalised to [0, 360).
+    """
+    n_sweep = max(int(n_sweep), 1)
+    base = 0.0 if prior is None else float(prior)
+    order = [base] if prior is None else [base, base + 180.0]
+    step = 360.0 / n_sweep
+    order += [base + k * step for k in range(1, n_sweep)]
+    out: list[float] = []
+    for a in order:
+        a = a % 360.0
+        if all(min(abs(a - b), 360 - abs(a - b)) > 1e-6 for b in out):
+            out.append(a)
+    return out
+
+
+def rotate_scale(image: np.ndarray, yaw_deg: float, scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scale by `scale` and rotate clockwise by `yaw_deg` onto a canvas holding the whole frame.
+
+    An image whose top points to heading θ (clockwise from north) shows the world rotated
+    counter-clockwise by θ; rotating it clockwise by θ makes it north-up. Returns (image, mask,
+    M) with M the 2x3 affine from input px to output px.
+    """
+    h, w = image.shape[:2]
+    # OpenCV's positive angle is counter-clockwise, hence -yaw.
+    m = cv2.getRotationMatrix2D((w / 2.0, h / 2.0), -yaw_deg, scale)
+    corners = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], np.float64) @ m.T
+    x0, y0 = np.floor(corners.min(0)).astype(int)
+    x1, y1 = np.ceil(corners.max(0)).astype(int)
+    m[:, 2] -= (x0, y0)
+    out_w, out_h = int(x1 - x0), int(y1 - y0)
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    if abs(yaw_deg % 360) < 1e-9 and interp == cv2.INTER_AREA:
+        out = cv2.resize(image, (out_w, out_h), interpolation=cv2.INTER_AREA)
+        return out, np.ones(out.shape[:2], bool), m
+    if scale < 0.5:  # antialias first: warpAffine only interpolates
+        small = cv2.resize(image, (max(1, round(w * scale)), max(1, round(h * scale))),
+                           interpolation=cv2.INTER_AREA)
+        sx, sy = small.shape[1] / w, small.shape[0] / h
+        pre = np.array([[sx, 0, 0], [0, sy, 0], [0, 0, 1]], np.float64)
+        m_small = m @ np.linalg.inv(pre)
+        out = cv2.warpAffine(small, m_small, (out_w, out_h), flags=cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_CONSTANT)
+        src_hw = small.shape[:2]
+        m_mask = m_small
+    else:
+        out = cv2.warpAffine(image, m, (out_w, out_h), flags=cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_CONSTANT)
+        src_hw = (h, w)
+        m_mask = m
+    mask = cv2.warpAffine(np.full(src_hw, 255, np.uint8), m_mask, (out_w, out_h),
+                          flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0
+    return out, mask, m
+
+
+def prepare(image: np.ndarray, image_gsd: float, level: int, level_gsd: float,
+            yaw_deg: float) -> Prepared:
+    """Resample `image` (ground resolution `image_gsd` m/px) to `level_gsd` and rotate north-up."""
+    scale = image_gsd / level_gsd
+    out, mask, m = rotate_scale(image, yaw_deg, scale)
+    h, w = image.shape[:2]
+    cx, cy = m @ np.array([w / 2.0, h / 2.0, 1.0])
+    return Prepared(out, mask, level_gsd, level, yaw_deg % 360.0, (float(cx), float(cy)))
+
+
+def center_crop(prep: Prepared, size: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """A `size` x `size` crop centred on the frame centre (zero-padded), and its (x0, y0) offset."""
+    h, w = prep.image.shape[:2]
+    cx, cy = prep.center
+    x0, y0 = int(round(cx - size / 2)), int(round(cy - size / 2))
+    out = np.zeros((size, size, 3), np.uint8)
+    sx0, sy0 = max(x0, 0), max(y0, 0)
+    sx1, sy1 = min(x0 + size, w), min(y0 + size, h)
+    if sx1 > sx0 and sy1 > sy0:
+        out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = prep.image[sy0:sy1, sx0:sx1]
+    return out, (x0, y0)
