@@ -348,3 +348,16 @@ def coarse_match(fa: torch.Tensor, fb: torch.Tensor, head: Optional[torch.nn.Mod
     logger.debug("coarse: %d mutual, support %d, score %.3f, method %s", out["n_mutual"],
                  out["support"], out["score"], out["method"])
     return out
+
+
+def chamfer_similarity(fa: torch.Tensor, fb: torch.Tensor) -> torch.Tensor:
+    """Region-level semantic similarity of a frame to each of M tiles.
+
+    fa: (Na, C) L2-normalised frame cells; fb: (M, Nb, C) L2-normalised tile cells. Returns (M,):
+    the mean over frame cells of their best cosine in the tile. Unlike a global descriptor of the
+    whole tile, it does not care what else the tile shows around the frame's footprint.
+    """
+    if fa.numel() == 0 or fb.numel() == 0:
+        return torch.zeros(fb.shape[0])
+    sim = torch.einsum("ac,mbc->mab", fa, fb)
+    return sim.max(dim=2).values.mean(dim=1)

@@ -84,7 +84,7 @@ def read_fixes(path: PathLike) -> list[dict]:
     if not path.is_file():
         raise InputError(f"{path}: fixes file not found; write one with "
                          "`mapdb query PACK FLIGHT -o FIXES`")
-    with open(path, newline="") as f:
+    with open(path, newline="", encoding="utf-8") as f:
         reader = csv.DictReader(f)
         cols = reader.fieldnames or []
         missing = [c for c in REQUIRED_COLUMNS if c not in cols]

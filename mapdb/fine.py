@@ -146,7 +146,7 @@ def _to_tensor(image: Image) -> torch.Tensor:
             image = image[..., None]
         if image.ndim != 3 or image.shape[2] not in (1, 3):
             raise InputError(f"images are (H, W, 3) or (H, W) arrays, got {image.shape}")
-        x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None]
+        x = torch.from_numpy(np.array(image, copy=True)).permute(2, 0, 1)[None]
         return x.float() / 255.0 if image.dtype == np.uint8 else x.float()
     if torch.is_tensor(image):
         x = image[None] if image.dim() == 3 else image

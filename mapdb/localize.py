@@ -22,7 +22,7 @@ def project(h: np.ndarray, xy) -> np.ndarray:
 
 def tile_to_world(transform: Affine, xy) -> tuple[float, float]:
     """Tile pixel (x=col, y=row, continuous, 0 = pixel corner) -> working CRS."""
-    x, y = transform * (float(xy[0]), float(xy[1]))
+    x, y = transform @ (float(xy[0]), float(xy[1]))
     return float(x), float(y)
 
 

@@ -65,6 +65,7 @@ def rotate_scale(image: np.ndarray, yaw_deg: float, scale: float) -> tuple[np.nd
     x1, y1 = np.ceil(corners.max(0)).astype(int)
     m[:, 2] -= (x0, y0)
     out_w, out_h = int(x1 - x0), int(y1 - y0)
+    m_cv = _centre_convention(m)
     interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
     if abs(yaw_deg % 360) < 1e-9 and interp == cv2.INTER_AREA:
         out = cv2.resize(image, (out_w, out_h), interpolation=cv2.INTER_AREA)
@@ -74,19 +75,27 @@ def rotate_scale(image: np.ndarray, yaw_deg: float, scale: float) -> tuple[np.nd
                            interpolation=cv2.INTER_AREA)
         sx, sy = small.shape[1] / w, small.shape[0] / h
         pre = np.array([[sx, 0, 0], [0, sy, 0], [0, 0, 1]], np.float64)
-        m_small = m @ np.linalg.inv(pre)
+        m_small = _centre_convention(m @ np.linalg.inv(pre))
         out = cv2.warpAffine(small, m_small, (out_w, out_h), flags=cv2.INTER_LINEAR,
                              borderMode=cv2.BORDER_CONSTANT)
         src_hw = small.shape[:2]
         m_mask = m_small
     else:
-        out = cv2.warpAffine(image, m, (out_w, out_h), flags=cv2.INTER_LINEAR,
+        out = cv2.warpAffine(image, m_cv, (out_w, out_h), flags=cv2.INTER_LINEAR,
                              borderMode=cv2.BORDER_CONSTANT)
         src_hw = (h, w)
-        m_mask = m
+        m_mask = m_cv
     mask = cv2.warpAffine(np.full(src_hw, 255, np.uint8), m_mask, (out_w, out_h),
                           flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0
     return out, mask, m
+
+
+def _centre_convention(m: np.ndarray) -> np.ndarray:
+    """The 2x3 affine `m` (pixel corners, pixel (0, 0) spans [0, 1)) as OpenCV's warps read it
+    (pixel centres at integer coordinates): x_cv = m(x_cv + 0.5) - 0.5."""
+    out = m.copy()
+    out[:, 2] += m[:, :2] @ np.array([0.5, 0.5]) - 0.5
+    return out
 
 
 def prepare(image: np.ndarray, image_gsd: float, level: int, level_gsd: float,

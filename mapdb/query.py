@@ -30,12 +30,14 @@ logger = logging.getLogger(__name__)
 
 default_conf = {
     "top_k": 3,  # candidates verified per yaw hypothesis (1 = the paper's top-1)
+    "rerank": "dense",  # 'dense': re-rank the global top-`rerank_m` by region-level dense
+    "rerank_m": 32,  # similarity (coarse.chamfer_similarity); 'none': global descriptor only
     "coarse": "sascm",  # 'sascm' or 'none' (fine matching over the whole retrieved tile)
     "head": None,  # trained SASCM 4D-conv head weights; None = training-free SoftMNN
     "min_inliers": 15,  # inliers for an 'ok' fix
     "distinct_ratio": 0.7,  # ... and no other place may have more than this fraction of its inliers
     "distinct_m": 15.0,  # "other place": a verified position farther than this from the best
-    "accept_inliers": 60,  # stop trying yaw hypotheses once a fix is this well verified
+    "accept_inliers": 40,  # stop trying yaw hypotheses once a fix is this well verified
     "rotations": 8,  # yaw sweep size (the prior, its opposite, then 360/rotations steps)
     "sweep_factor": 2.0,  # with a logged yaw, swept (non-prior) hypotheses need this x min_inliers
     "gsd": None,  # frame ground resolution override, m/px
@@ -44,12 +46,13 @@ default_conf = {
     "max_aniso": 2.0,  # accepted homography anisotropy (shear) at the frame centre
     "max_rot_deg": 30.0,  # accepted residual rotation (at least half the sweep step + 7.5)
     "fine": {},  # mapdb.fine conf overrides
-    "tile_cache": 64,  # decoded tiles kept in memory
+    "tile_cache": 64,  # decoded tiles (and their fine features) kept in memory
+    "dense_cache": 1024,  # tiles' dense features kept in memory (float16, ~128 KB each)
     "matcher": "xfeat",  # fine matcher: 'xfeat' (mutual NN), 'lighterglue', or 'sift' (baseline)
     "retrieval_only": False,  # ablation: report the retrieved tile's centre, no matching
     "fine_min_px": 256,  # upsample regions A/B until the frame's short side has this many px
     "fine_max_up": 4.0,  # ... by at most this factor
-    "fine_max_px": 1024,  # largest region B side fed to the fine matcher
+    "fine_tile_max_kp": 8192,  # keypoints of an upsampled tile (top_k x f^2, capped)
     "weights": None,  # backbone weights file for presets the user supplies
     "decode_max_side": None,  # decode photos at most this big (None: what the pack level needs)
 }
@@ -108,6 +111,8 @@ class Localizer:
         self.index = self.pack.index()
         self.tile_levels = self.pack.levels_col()
         self._tiles: OrderedDict = OrderedDict()
+        self._fine: OrderedDict = OrderedDict()
+        self._dense: OrderedDict = OrderedDict()
         logger.info("query conf\n%s", pformat(self.conf))
 
     def _check_models(self, info: dict) -> None:
@@ -131,6 +136,51 @@ class Localizer:
         if len(self._tiles) > self.conf["tile_cache"]:
             self._tiles.popitem(last=False)
         return tile
+
+    def tile_dense(self, tile_id: int) -> np.ndarray:
+        """A tile's dense coarse features (h, w, C) float16, cached."""
+        hit = self._dense.get(tile_id)
+        if hit is not None:
+            self._dense.move_to_end(tile_id)
+            return hit
+        d = self.pack.dense([tile_id])[0].astype(np.float16)
+        self._dense[tile_id] = d
+        if len(self._dense) > self.conf["dense_cache"]:
+            self._dense.popitem(last=False)
+        return d
+
+    def tile_fine(self, tile_id: int, f: float) -> dict:
+        """Fine features of a whole tile at scale f (keypoints in tile px x f), cached per
+        (tile, f): every yaw hypothesis and the next frames reuse them."""
+        import cv2
+
+        key = (tile_id, f)
+        hit = self._fine.get(key)
+        if hit is not None:
+            self._fine.move_to_end(key)
+            return hit
+        tile = self.tile_image(tile_id)
+        img, mask = tile.array, tile.mask
+        if f != 1:
+            img = cv2.resize(img, None, fx=f, fy=f, interpolation=cv2.INTER_CUBIC)
+            mask = cv2.resize(mask.astype(np.uint8), (img.shape[1], img.shape[0]),
+                              interpolation=cv2.INTER_NEAREST) > 0
+        if self.conf["matcher"] == "sift":
+            from mapdb import sift
+
+            feats = sift.detect(img, {"max_keypoints": int(4096 * f * f)})
+        else:
+            from mapdb import fine
+
+            # keep the keypoint density of an unscaled tile
+            top_k = int(min(self.conf["fine_tile_max_kp"],
+                            fine.default_conf["top_k"] * f * f))
+            feats = fine.detect(self.fine_model, img, {**self.conf["fine"], "top_k": top_k})
+        feats = _keep_inside(feats, mask)
+        self._fine[key] = feats
+        if len(self._fine) > self.conf["tile_cache"]:
+            self._fine.popitem(last=False)
+        return feats
 
     def localize(self, frame: Frame) -> Fix:
         timer = Timer()
@@ -273,13 +323,14 @@ class Localizer:
         c = self.conf
         short = min(prep.image.shape[:2])
         f = min(c["fine_max_up"], max(1.0, c["fine_min_px"] / max(short, 1)), prep.gsd / image_gsd)
-        return max(1.0, float(f))
+        # quarter-octave steps, so tile features computed at one scale serve many frames
+        return float(2 ** (math.floor(4 * math.log2(max(f, 1.0)) + 1e-9) / 4))
 
     def _try(self, prep, image: np.ndarray, image_gsd: float, timer: Timer,
              scale_range) -> list[Candidate]:
         """Retrieve and verify the top-k tiles for one prepared (scaled, rotated) hypothesis;
         returns the candidates that passed verification."""
-        import cv2
+        import torch
 
         from mapdb import coarse, extract, fine, localize, prepare
         from mapdb import index as faiss_index
@@ -298,12 +349,20 @@ class Localizer:
             dense = feats["dense"][0].astype(np.float32)  # (h, w, C)
             cell_valid = valid[stride // 2::stride, stride // 2::stride][:dense.shape[0], :dense.shape[1]]
             dense[~cell_valid] = 0.0
-            k_search = min(self.index.ntotal, max(c["top_k"] * len(self.levels) * 4, c["top_k"]))
+            m = max(c["top_k"], c["rerank_m"] if c["rerank"] == "dense" else 0)
+            k_search = min(self.index.ntotal, m * len(self.levels) * 2)
             scores, ids = faiss_index.search(self.index, gdesc[None].astype(np.float32), k_search)
             cands = [Candidate(int(i), float(s)) for s, i in zip(scores[0], ids[0])
-                     if i >= 0 and self.tile_levels[i] == prep.level][: c["top_k"]]
+                     if i >= 0 and self.tile_levels[i] == prep.level][:m]
         if not cands:
             return []
+        if c["rerank"] == "dense" and len(cands) > c["top_k"]:
+            with timer("rerank"):
+                cells = torch.from_numpy(dense[cell_valid])
+                tiles = torch.from_numpy(np.stack([self.tile_dense(t.tile) for t in cands]))
+                sim = coarse.chamfer_similarity(cells, tiles.flatten(1, 2).float()).numpy()
+                order = np.argsort(-sim, kind="stable")[: c["top_k"]]
+                cands = [cands[i] for i in order]
         if c["retrieval_only"]:  # ablation: the retrieved tile's centre is the fix
             top = cands[0]
             top.center_px = (self.tile_px / 2.0, self.tile_px / 2.0)
@@ -321,12 +380,10 @@ class Localizer:
             return []
         verified = []
         for cand in cands:
-            with timer("tile"):
-                tile = self.tile_image(cand.tile)
             b_box = (0.0, 0.0, float(self.tile_px), float(self.tile_px))
             if c["coarse"] == "sascm":
                 with timer("coarse"):
-                    tdense = self.pack.dense([cand.tile])[0]
+                    tdense = self.tile_dense(cand.tile).astype(np.float32)
                     cm = coarse.coarse_match(_chw(dense), _chw(tdense), head=self.head)
                     if cm.get("center_b") is not None and cm.get("support", 0) > 0:
                         r, col = cm["center_b"]
@@ -335,28 +392,18 @@ class Localizer:
                         cx = (col + 0.5) * stride + (prep.center[0] - ox - dense.shape[1] * stride / 2)
                         half = side * c["region_margin"] / 2 + 2 * stride
                         b_box = (cx - half, cy - half, cx + half, cy + half)
+            with timer("tile"):
+                tall = self.tile_fine(cand.tile, f)
             with timer("fine"):
-                x0, y0 = max(0, int(b_box[0])), max(0, int(b_box[1]))
-                x1 = min(self.tile_px, int(math.ceil(b_box[2])))
-                y1 = min(self.tile_px, int(math.ceil(b_box[3])))
-                if x1 - x0 < 16 or y1 - y0 < 16:
-                    continue
-                fb = min(f, c["fine_max_px"] / max(x1 - x0, y1 - y0))
-                region = tile.array[y0:y1, x0:x1]
-                if fb != 1:
-                    region = cv2.resize(region, None, fx=fb, fy=fb, interpolation=cv2.INTER_CUBIC)
-                tf = self._features(region)
-                keep = tile.mask[y0:y1, x0:x1]
-                tf = _keep_inside(tf, cv2.resize(keep.astype(np.uint8), (region.shape[1], region.shape[0]),
-                                                 interpolation=cv2.INTER_NEAREST) > 0)
+                tf = _subset(tall, _in_box(tall["keypoints"], tuple(v * f for v in b_box)))
                 if len(tf["keypoints"]) < 4:
                     continue
-                pairs = self._match(fr, tf, prep_f.image.shape[1::-1], region.shape[1::-1])
+                size_b = (int(self.tile_px * f), int(self.tile_px * f))
+                pairs = self._match(fr, tf, prep_f.image.shape[1::-1], size_b)
                 if len(pairs) < 4:
                     continue
                 k0 = fr["keypoints"][pairs[:, 0]]
-                # tile-region px -> tile px at the fine scale f
-                k1 = (tf["keypoints"][pairs[:, 1]] / fb + np.array([x0, y0], np.float32)) * f
+                k1 = tf["keypoints"][pairs[:, 1]]  # tile px at the fine scale f
                 h, inl = fine.estimate_homography(k0, k1, {**fine.default_conf, **c["fine"]})
                 max_rot = max(c["max_rot_deg"], 180.0 / max(c["rotations"], 1) + 7.5)
                 if not localize.plausible(h, prep_f.center, scale_range, c["max_aniso"], max_rot):
@@ -381,6 +428,10 @@ def _crop_mask(mask: np.ndarray, offset: tuple[int, int], size: int) -> np.ndarr
     if sx1 > sx0 and sy1 > sy0:
         out[sy0 - oy:sy1 - oy, sx0 - ox:sx1 - ox] = mask[sy0:sy1, sx0:sx1]
     return out
+
+
+def _subset(feats: dict, keep: np.ndarray) -> dict:
+    return {k: v[keep] for k, v in feats.items()}
 
 
 def _keep_inside(feats: dict, mask: np.ndarray) -> dict:
@@ -408,14 +459,14 @@ def _in_box(kp: np.ndarray, box) -> np.ndarray:
 
 FIX_COLUMNS = ["image", "status", "lat", "lon", "x", "y", "crs", "yaw_deg", "inliers", "score", "tile",
                "ms_total"]
-STAGES = ["load", "prepare", "retrieve", "coarse", "tile", "fine"]
+STAGES = ["load", "prepare", "retrieve", "rerank", "coarse", "tile", "fine"]
 
 
 def write_fixes(fixes: list[Fix], path: Path, profile: bool = False) -> None:
     """fixes.csv, atomically (written beside, then renamed)."""
     cols = FIX_COLUMNS + ([f"ms_{s}" for s in STAGES] if profile else [])
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
+    with open(tmp, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(cols)
         for fx in fixes:

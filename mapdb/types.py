@@ -43,7 +43,7 @@ class TileSpec:
 
     @property
     def center(self) -> Tuple[float, float]:
-        return self.transform * (self.size / 2.0, self.size / 2.0)
+        return self.transform @ (self.size / 2.0, self.size / 2.0)
 
 
 @dataclass(frozen=True)
