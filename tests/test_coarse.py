@@ -208,3 +208,14 @@ def test_sascm_load_roundtrip(tmp_path):
         sascm.load(weights=tmp_path / "missing.pt")
     with pytest.raises(InputError):
         sascm.NeighbourhoodConsensus(channels=(4, 2))
+
+
+def test_chamfer_similarity_prefers_the_tile_that_contains_the_frame():
+    torch.manual_seed(0)
+    tile = torch.nn.functional.normalize(torch.randn(32 * 32, 16), dim=1)
+    other = torch.nn.functional.normalize(torch.randn(32 * 32, 16), dim=1)
+    frame = tile[100:140]  # frame cells are a subset of the first tile's cells
+    sim = coarse.chamfer_similarity(frame, torch.stack([other, tile]))
+    assert sim.shape == (2,)
+    assert sim[1] == pytest.approx(1.0, abs=1e-5) and sim[0] < 0.9
+    assert coarse.chamfer_similarity(frame[:0], torch.stack([tile])).tolist() == [0.0]
