@@ -129,3 +129,19 @@ def list_weights() -> list[dict]:
         out.append({"name": spec.name, "file": spec.filename, "present": p is not None,
                     "path": str(p) if p else None, "sha256": spec.sha256, "obtain": spec.obtain})
     return out
+
+
+def load_strict(model, state: dict, path: Path, hint: str) -> None:
+    """`model.load_state_dict(state, strict=True)`, but a mismatch is one WeightsError line
+    naming the file and the first missing, unexpected or mis-shaped keys, plus `hint`."""
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    bad_shape = sorted(k for k in set(own) & set(state)
+                       if tuple(own[k].shape) != tuple(state[k].shape))
+    if missing or unexpected or bad_shape:
+        detail = "; ".join(f"{what}: {', '.join(keys[:3])}{' ...' if len(keys) > 3 else ''}"
+                           for what, keys in (("missing", missing), ("unexpected", unexpected),
+                                              ("shape mismatch", bad_shape)) if keys)
+        raise WeightsError(f"{path}: does not match {type(model).__name__} ({detail}); {hint}")
+    model.load_state_dict(state, strict=True)

@@ -415,18 +415,7 @@ def matcher_state(path: Path) -> Dict[str, torch.Tensor]:
 def load_state(model: LighterGlue, path: Path) -> None:
     """Strictly load the matcher of `path`; WeightsError naming the file if keys/shapes differ."""
     state = matcher_state(path)
-    own = model.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    bad_shape = sorted(k for k in set(own) & set(state)
-                       if tuple(own[k].shape) != tuple(state[k].shape))
-    if missing or unexpected or bad_shape:
-        detail = "; ".join(f"{what}: {', '.join(keys[:3])}{' ...' if len(keys) > 3 else ''}"
-                           for what, keys in (("missing", missing), ("unexpected", unexpected),
-                                              ("shape mismatch", bad_shape)) if keys)
-        raise WeightsError(f"{path}: does not match LighterGlue with conf {model.conf} ({detail}); "
-                           "supply xfeat-lighterglue.pt or matching options")
-    model.load_state_dict(state, strict=True)
+    weights_mod.load_strict(model, state, path, f"conf {model.conf}: supply xfeat-lighterglue.pt or matching options")
 
 
 def load(pretrained: bool = True, weights: Optional[Path] = None, device: Device = "cpu",

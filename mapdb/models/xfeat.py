@@ -145,18 +145,7 @@ def load_state(model: nn.Module, path: Path) -> None:
                            "reinstall it or pass the right --weights") from None
     if not isinstance(state, dict):
         raise WeightsError(f"{path}: expected a state dict, got {type(state).__name__}")
-    own = model.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    bad_shape = sorted(k for k in set(own) & set(state)
-                       if tuple(own[k].shape) != tuple(state[k].shape))
-    if missing or unexpected or bad_shape:
-        detail = "; ".join(f"{what}: {', '.join(keys[:3])}{' ...' if len(keys) > 3 else ''}"
-                           for what, keys in (("missing", missing), ("unexpected", unexpected),
-                                              ("shape mismatch", bad_shape)) if keys)
-        raise WeightsError(f"{path}: does not match {type(model).__name__} ({detail}); "
-                           "supply the matching weights file")
-    model.load_state_dict(state, strict=True)
+    weights_mod.load_strict(model, state, path, "supply the matching weights file")
 
 
 def load(pretrained: bool = True, weights: Optional[Path] = None,
