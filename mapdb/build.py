@@ -167,7 +167,7 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
         "area_km2": float(sum(m.valid_area_m2 for m in mosaics) / 1e6),
     }
     fp = fingerprint(manifest)  # inputs' sha256 are in the manifest
-    logger.info("build %s\n%s", pack, pformat(build_args))
+    logger.debug("build %s\n%s", pack, pformat(build_args))
     logger.info("%d tile candidates over %d level(s) %s m/px in %s", len(specs), len(gsds), gsds,
                 manifest["crs"])
 

@@ -29,7 +29,7 @@ from mapdb.types import Fix, Frame
 logger = logging.getLogger(__name__)
 
 default_conf = {
-    "top_k": 3,  # candidates verified per yaw hypothesis (1 = the paper's top-1)
+    "top_k": 5,  # candidates verified per yaw hypothesis (1 = the paper's top-1)
     "rerank": "dense",  # 'dense': re-rank the global top-`rerank_m` by region-level dense
     "rerank_m": 32,  # similarity (coarse.chamfer_similarity); 'none': global descriptor only
     "coarse": "sascm",  # 'sascm' or 'none' (fine matching over the whole retrieved tile)
@@ -113,7 +113,7 @@ class Localizer:
         self._tiles: OrderedDict = OrderedDict()
         self._fine: OrderedDict = OrderedDict()
         self._dense: OrderedDict = OrderedDict()
-        logger.info("query conf\n%s", pformat(self.conf))
+        logger.debug("query conf\n%s", pformat(self.conf))
 
     def _check_models(self, info: dict) -> None:
         want = self.pack.manifest["models"]["backbone"]
