@@ -81,18 +81,22 @@ class Benchmark:
         return [p for p in paths if not p.exists()]
 
 
+# Simulated cameras are nadir (tilt_deg=0), as a gimballed drone camera is: mapdb reports the image
+# centre's ground point while the flight's truth is the drone's position, and a tilt of t degrees
+# puts them alt * tan(t) apart (3 deg: 10 m at 200 m AGL, 63 m at 1200 m), which would be scored
+# as localization error.
 def _levir_flight(src: Path, n: int, seed: int) -> dict:
     # 170-230 m AGL, 60 deg x 640 px: 196-266 m x 147-199 m footprints (0.31-0.42 m/px) inside the
-    # ~528 x 607 m image; 16 frames spread over two lawnmower legs.
+    # ~528 x 607 m image; frames 40 m apart over two lawnmower legs and the turn between them.
     return dict(pattern="lawnmower", n_frames=n, length_m=600.0, alt_m=(170.0, 230.0),
-                hfov_deg=60.0, size=(640, 480), seed=seed)
+                hfov_deg=60.0, size=(640, 480), seed=seed, tilt_deg=0.0)
 
 
 def _naip_flight(n: int, seed: int) -> dict:
     # 1000-1400 m AGL: 1.15-1.62 km x 0.87-1.21 km footprints (1.8-2.5 m/px) inside the
     # 4.67 x 3.6 km image; the path keeps the footprint radius from the edge.
     return dict(pattern="lawnmower", n_frames=n, length_m=5000.0, alt_m=(1000.0, 1400.0),
-                hfov_deg=60.0, size=(640, 480), seed=seed)
+                hfov_deg=60.0, size=(640, 480), seed=seed, tilt_deg=0.0)
 
 
 def default_benchmarks(data: Path, frames: Optional[int] = None) -> list[Benchmark]:
@@ -108,12 +112,12 @@ def default_benchmarks(data: Path, frames: Optional[int] = None) -> list[Benchma
     return [
         Benchmark("levir-austin",
                   "pack: LEVIR-CD Austin test_1..4 A (earlier date), 0.5 m/px; flights rendered "
-                  "from the B (later) images, 170-230 m AGL",
+                  "from the B (later) images, 170-230 m AGL, nadir camera",
                   a, {}, tuple(FlightSpec(f"test_{i + 1}", b[i], _levir_flight(b[i], n, i + 1))
                                for i in range(4))),
         Benchmark("naip-northdakota",
                   "pack: NAIP 2009-08-18, 5 m/px; flights rendered from 2012-07-31 and "
-                  "2014-07-20, 1000-1400 m AGL",
+                  "2014-07-20, 1000-1400 m AGL, nadir camera",
                   (nd["20090818"],), {},
                   (FlightSpec("2012", nd["20120731"], _naip_flight(n, 12)),
                    FlightSpec("2014", nd["20140720"], _naip_flight(n, 14)))),
@@ -143,7 +147,27 @@ def _key(obj) -> str:
             return [ident(x) for x in v]
         return v
 
-    return hashlib.sha256(json.dumps(ident(obj), sort_keys=True, default=str).encode()).hexdigest()[:10]
+    text = json.dumps(ident(obj), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:10]
+
+
+# mapdb sources whose code decides a pack's or a rendered flight's bytes: a cached artefact made by
+# other code is rebuilt, so a report never mixes packs of an older extractor with newer queries.
+PACK_CODE = ("build.py", "tiling.py", "extract.py", "pack.py", "index.py", "geo.py", "models")
+FLIGHT_CODE = ("simulate.py", "flightlog.py", "geo.py")
+
+
+def _code_hash(names: Sequence[str]) -> str:
+    import mapdb
+
+    root = Path(mapdb.__file__).parent
+    h = hashlib.sha256()
+    for name in names:
+        p = root / name
+        for f in sorted(p.rglob("*.py")) if p.is_dir() else [p]:
+            h.update(f.relative_to(root).as_posix().encode())
+            h.update(f.read_bytes() if f.is_file() else b"")
+    return h.hexdigest()[:12]
 
 
 def _slug(text: str) -> str:
@@ -155,7 +179,8 @@ def ensure_pack(bench: Benchmark, workdir: Path, threads: Optional[int], device:
     """The benchmark's pack, built unless a pack of the same inputs and settings is cached."""
     from mapdb.build import build
 
-    key = _key({"inputs": list(bench.pack_inputs), "build": bench.build})
+    key = _key({"inputs": list(bench.pack_inputs), "build": bench.build,
+                "code": _code_hash(PACK_CODE)})
     pack = workdir / "packs" / f"{_slug(Path(bench.pack_inputs[0]).stem)}-{key}.h5"
     if pack.is_file():
         log(f"  pack {pack} (cached)")
@@ -174,7 +199,8 @@ def ensure_flight(spec: FlightSpec, workdir: Path, log: Callable[[str], None]) -
 
     if spec.simulate is None:
         return spec.source
-    key = _key({"source": spec.source, "simulate": spec.simulate})
+    key = _key({"source": spec.source, "simulate": spec.simulate,
+                "code": _code_hash(FLIGHT_CODE)})
     out = workdir / "flights" / f"{_slug(spec.source.stem)}-{key}"
     csv_path = out / "flight.csv"
     done = out / ".complete"  # written last: a rendering interrupted half-way is redone
@@ -279,9 +305,9 @@ def run_benchmark(bench: Benchmark, methods: Sequence[str], workdir: Path, *,
     from mapdb.pack import info
 
     pinfo = info(pack)
+    keys = ("tiles", "levels", "tile_px", "crs", "counts", "area_km2", "bytes", "index")
     result = dict(description=bench.description, pack=str(pack),
-                  pack_info={k: pinfo.get(k) for k in ("tiles", "levels", "tile_px", "crs", "counts",
-                                                       "area_km2", "bytes", "index") if k in pinfo},
+                  pack_info={k: pinfo[k] for k in keys if k in pinfo},
                   flights=flight_info, methods={}, errors={})
     for name in methods:
         _, conf = METHODS[name]
@@ -358,7 +384,7 @@ def render_markdown(report: dict) -> str:
     lines = [
         "# mapdb benchmark results", "",
         f"- command: `{meta['command']}`",
-        f"- date: {meta['date']} (UTC), total wall time {meta['wall_s']:.0f} s",
+        f"- started: {meta['date']} (UTC), total wall time {meta['wall_s']:.0f} s",
         f"- machine: nproc {m['nproc']}, {m['cpu']}, torch threads {m['torch_threads']}, "
         f"device {m['device']}{' (' + m['gpu'] + ')' if m.get('gpu') else ''}; mapdb {m['mapdb']}"
         f"{', commit ' + m['commit'] if m.get('commit') else ''}",
@@ -437,6 +463,8 @@ def run_suite(benchmarks: Sequence[Benchmark], methods: Sequence[str], workdir: 
 
     extract.set_threads(threads)
     t0 = time.perf_counter()
+    started = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    machine = machine_info(threads, device)  # before running: the commit that produced the numbers
     skipped, runnable = [], []
     for name in methods:
         why = method_available(name, device)
@@ -456,18 +484,17 @@ def run_suite(benchmarks: Sequence[Benchmark], methods: Sequence[str], workdir: 
             continue
         report["benchmarks"][bench.name] = run_benchmark(bench, runnable, workdir,
                                                          threads=threads, device=device, log=log)
-    report["meta"] = dict(command=command, date=datetime.now(timezone.utc).isoformat(
-        timespec="seconds"), wall_s=round(time.perf_counter() - t0, 1), frames=frames,
-        quick=quick, methods=list(runnable), workdir=str(workdir),
-        machine=machine_info(threads, device),
-        method_conf={n: METHODS[n][1] for n in runnable})
+    report["meta"] = dict(command=command, date=started, wall_s=round(time.perf_counter() - t0, 1),
+                          frames=frames, quick=quick, methods=list(runnable), workdir=str(workdir),
+                          machine=machine, method_conf={n: METHODS[n][1] for n in runnable})
     md, js = write_report(report, out_dir)
     log(f"wrote {md} and {js} in {report['meta']['wall_s']:.0f} s")
     return report
 
 
 def main(argv: Optional[list[str]] = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help=f"{QUICK_FRAMES} frames per flight")
     ap.add_argument("--frames", type=int, default=None,
                     help=f"frames per flight (default {FULL_FRAMES}; real photos: all)")
