@@ -250,9 +250,9 @@ class Localizer:
                         continue
                     if best is None or cand.score > best.score:
                         best, best_level = cand, level
-                if best is not None and best.inliers >= c["accept_inliers"]:
+                if best is not None and (best.inliers >= c["accept_inliers"] or c["retrieval_only"]):
                     break
-            if best is not None and best.inliers >= c["accept_inliers"]:
+            if best is not None and (best.inliers >= c["accept_inliers"] or c["retrieval_only"]):
                 break
         if best is None or best.inliers < c["min_inliers"]:
             top = max(verified, key=lambda v: v.inliers, default=None)
