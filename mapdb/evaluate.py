@@ -277,13 +277,14 @@ def metrics(per_frame: list[dict], fixes: Optional[list[dict]] = None) -> dict:
 
 
 # ---------------------------------------------------------------------------------------- files
-def _jsonable(obj):
+def to_jsonable(obj):
+    """Plain JSON types for metrics and reports: numpy scalars, paths, sets; NaN/inf -> None."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [to_jsonable(v) for v in obj]
     if isinstance(obj, (set, frozenset)):
-        return sorted(_jsonable(v) for v in obj)
+        return sorted(to_jsonable(v) for v in obj)
     if isinstance(obj, Path):
         return str(obj)
     if isinstance(obj, (np.integer,)):
@@ -343,7 +344,7 @@ def evaluate_files(fixes_csv: PathLike, flights: list[Path], json_out: Optional[
         json_out = Path(json_out)
         json_out.parent.mkdir(parents=True, exist_ok=True)
         tmp = json_out.with_name(json_out.name + ".tmp")
-        tmp.write_text(json.dumps(_jsonable(result), indent=2, allow_nan=False) + "\n")
+        tmp.write_text(json.dumps(to_jsonable(result), indent=2, allow_nan=False) + "\n")
         tmp.replace(json_out)
     return result
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import math
 import os
 import platform
 import shlex
@@ -331,22 +330,6 @@ def _pct(v) -> str:
 
 
 # ------------------------------------------------------------------------------------ report
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (set, frozenset)):
-        return sorted(_jsonable(v) for v in obj)
-    if isinstance(obj, Path):
-        return str(obj)
-    if hasattr(obj, "item") and not isinstance(obj, (str, bytes)):  # numpy scalar
-        obj = obj.item()
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    return obj
-
-
 def machine_info(threads: Optional[int], device: str) -> dict:
     import torch
 
@@ -430,9 +413,11 @@ def render_markdown(report: dict) -> str:
 
 def write_report(report: dict, out_dir: Path) -> tuple[Path, Path]:
     """results.json (everything, per-frame records included) and results.md (the tables)."""
+    from mapdb.evaluate import to_jsonable
+
     out_dir.mkdir(parents=True, exist_ok=True)
     js, md = out_dir / "results.json", out_dir / "results.md"
-    for path, text in ((js, json.dumps(_jsonable(report), indent=1, allow_nan=False) + "\n"),
+    for path, text in ((js, json.dumps(to_jsonable(report), indent=1, allow_nan=False) + "\n"),
                        (md, render_markdown(report) + "\n")):
         tmp = path.with_name(path.name + ".tmp")
         tmp.write_text(text)
