@@ -225,7 +225,7 @@ def test_csv_relative_paths_values_and_bad_rows(tmp_path, monkeypatch):
     (tmp_path / "frames").mkdir()
     for i in range(4):
         Image.fromarray(noise_rgb(48, 64, i)).save(tmp_path / "frames" / f"f{i}.png")
-    csv_path = write_rows(tmp_path / "flight.csv",
+    write_rows(tmp_path / "flight.csv",
                           ["image", "timestamp", "alt_agl_m", "yaw_deg", "hfov_deg", "focal_px",
                            "lat", "lon", "roll_deg"],
                           [["frames/f0.png", "2024-05-01T10:00:00", "120", "370", "60", "", "48.1",

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import importlib
 
-from mapdb.errors import InputError
+from mapdb.errors import InputError, WeightsError
 
 
 def load_model(name: str, **kwargs):
@@ -20,3 +20,17 @@ def load_model(name: str, **kwargs):
             raise InputError(f"unknown model {name!r}: no file mapdb/models/{name}.py") from None
         raise
     return module.load(**kwargs)
+
+
+def read_state(path) -> dict:
+    """A torch state dict from `path` (weights_only); WeightsError naming the file otherwise."""
+    import torch
+
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # unpickling errors come in many types
+        raise WeightsError(f"{path}: not a readable torch weights file ({exc}); "
+                           "reinstall it or pass the right --weights") from None
+    if not isinstance(state, dict):
+        raise WeightsError(f"{path}: expected a state dict, got {type(state).__name__}")
+    return state

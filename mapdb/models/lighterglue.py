@@ -33,7 +33,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from mapdb import weights as weights_mod
-from mapdb.errors import InputError, WeightsError
+from mapdb.errors import InputError
 
 logger = logging.getLogger(__name__)
 
@@ -400,13 +400,9 @@ class LighterGlue(nn.Module):
 def matcher_state(path: Path) -> Dict[str, torch.Tensor]:
     """The matcher tensors of a LighterGlue weights file (the `matcher.` prefix stripped when
     present; a plain LightGlue state dict is taken as it is)."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # unpickling errors come in many types
-        raise WeightsError(f"{path}: not a readable torch weights file ({exc}); "
-                           "reinstall it or pass the right --weights") from None
-    if not isinstance(state, dict):
-        raise WeightsError(f"{path}: expected a state dict, got {type(state).__name__}")
+    from mapdb.models import read_state
+
+    state = read_state(path)
     if any(k.startswith(_STATE_PREFIX) for k in state):
         return {k[len(_STATE_PREFIX):]: v for k, v in state.items() if k.startswith(_STATE_PREFIX)}
     return dict(state)

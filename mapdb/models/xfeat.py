@@ -17,7 +17,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from mapdb import weights as weights_mod
-from mapdb.errors import InputError, WeightsError
+from mapdb.errors import InputError
 
 logger = logging.getLogger(__name__)
 
@@ -138,13 +138,9 @@ class XFeatModel(nn.Module):
 
 def load_state(model: nn.Module, path: Path) -> None:
     """Strictly load a torch state dict from `path`; WeightsError naming the file if it differs."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # unpickling errors come in many types
-        raise WeightsError(f"{path}: not a readable torch weights file ({exc}); "
-                           "reinstall it or pass the right --weights") from None
-    if not isinstance(state, dict):
-        raise WeightsError(f"{path}: expected a state dict, got {type(state).__name__}")
+    from mapdb.models import read_state
+
+    state = read_state(path)
     weights_mod.load_strict(model, state, path, "supply the matching weights file")
 
 
