@@ -361,3 +361,19 @@ def chamfer_similarity(fa: torch.Tensor, fb: torch.Tensor) -> torch.Tensor:
         return torch.zeros(fb.shape[0])
     sim = torch.einsum("ac,mbc->mab", fa, fb)
     return sim.max(dim=2).values.mean(dim=1)
+
+
+def conv4d_reference(x: torch.Tensor, weight: torch.Tensor,
+                     bias: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Slow, obviously-correct 4D convolution ('same' padding): the sum over every kernel offset
+    of a shifted slice times that tap's (Cout, Cin) matrix. The reference `conv4d` is checked and
+    benchmarked against."""
+    bs, ci, *sz = x.shape
+    co, _, k = weight.shape[:3]
+    p = k // 2
+    xp = F.pad(x, (p,) * 8)
+    out = torch.zeros(bs, co, *sz, dtype=x.dtype)
+    for o in np.ndindex(k, k, k, k):
+        sl = xp[:, :, o[0]:o[0] + sz[0], o[1]:o[1] + sz[1], o[2]:o[2] + sz[2], o[3]:o[3] + sz[3]]
+        out += torch.einsum("oi,bi...->bo...", weight[(slice(None), slice(None)) + o], sl)
+    return out if bias is None else out + bias.view(1, -1, 1, 1, 1, 1)

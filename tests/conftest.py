@@ -77,3 +77,32 @@ def make_geotiff(tmp_path):
         return path
 
     return make
+
+
+@pytest.fixture(autouse=True)
+def restore_mapdb_logger():
+    """The CLI group configures the `mapdb` logger with the runner's stderr; undo it afterwards."""
+    import logging
+
+    lg = logging.getLogger("mapdb")
+    handlers, level = lg.handlers[:], lg.level
+    yield
+    lg.handlers[:], lg.level = handlers, level
+
+
+def cli_run(*args):
+    """Invoke the `mapdb` CLI in-process; exceptions propagate so a crash is a test failure."""
+    from click.testing import CliRunner
+
+    from mapdb.cli import main
+
+    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+
+
+def one_error_line(result) -> str:
+    """Exit 1, no traceback, and stderr is exactly one `Error: ...` line (run with -q)."""
+    assert result.exit_code == 1, (result.exit_code, result.output)
+    assert "Traceback" not in result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error: "), result.stderr
+    return lines[0]

@@ -17,36 +17,16 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
 from mapdb.build import partial_path
-from mapdb.cli import main
+from conftest import cli_run as run
+from conftest import one_error_line
 from mapdb.pack import Pack, PackWriter
 from mapdb.weights import REGISTRY
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(autouse=True)
-def restore_mapdb_logger():
-    """The CLI group configures the `mapdb` logger with the runner's stderr; undo it afterwards."""
-    lg = logging.getLogger("mapdb")
-    handlers, level = lg.handlers[:], lg.level
-    yield
-    lg.handlers[:], lg.level = handlers, level
-
-
-def run(*args: str):
-    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
-
-
-def one_error_line(result) -> str:
-    """Exit 1, no traceback, and stderr is exactly one `Error: ...` line (run with -q)."""
-    assert result.exit_code == 1, (result.exit_code, result.output)
-    assert "Traceback" not in result.output
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("Error: "), result.stderr
-    return lines[0]
 
 
 @pytest.fixture(scope="module")

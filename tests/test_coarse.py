@@ -5,24 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from mapdb import coarse
 from mapdb.errors import InputError, WeightsError
 from mapdb.models import load_model, sascm
-
-
-def naive_conv4d(x, w, b):
-    """Reference 4D conv: sum over every kernel offset of a shifted slice times the tap matrix."""
-    bs, ci, *s = x.shape
-    co, _, k = w.shape[:3]
-    p = k // 2
-    xp = F.pad(x, (p,) * 8)
-    out = torch.zeros(bs, co, *s, dtype=x.dtype)
-    for o in np.ndindex(k, k, k, k):
-        sl = xp[:, :, o[0]:o[0] + s[0], o[1]:o[1] + s[1], o[2]:o[2] + s[2], o[3]:o[3] + s[3]]
-        out += torch.einsum("oi,bi...->bo...", w[(slice(None), slice(None)) + o], sl)
-    return out if b is None else out + b.view(1, -1, 1, 1, 1, 1)
 
 
 def test_correlation_equals_loop():
@@ -69,7 +55,7 @@ def test_conv4d_equals_naive(shape, cin, cout, k, impl):
     x = torch.rand(2, cin, *shape, generator=g)
     w = torch.randn(cout, cin, k, k, k, k, generator=g) * 0.1
     b = torch.randn(cout, generator=g)
-    ref = naive_conv4d(x.double(), w.double(), b.double()).float()
+    ref = coarse.conv4d_reference(x.double(), w.double(), b.double()).float()
     fn = getattr(coarse, impl)
     out = fn(x, w, b)
     assert out.shape == ref.shape

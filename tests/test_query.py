@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import csv
 import json
-import logging
 import shutil
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -22,12 +21,12 @@ import h5py
 import numpy as np
 import pytest
 import rasterio
-from click.testing import CliRunner
 from pyproj import Geod, Transformer
 from rasterio.transform import from_origin
 
 from mapdb.build import build
-from mapdb.cli import main
+from conftest import cli_run as run
+from conftest import one_error_line
 from mapdb.errors import FlightError, InputError, PackError
 from mapdb.query import FIX_COLUMNS, STAGES, query
 from mapdb.simulate import simulate
@@ -43,26 +42,6 @@ MAX_ERR_M = 4.0  # fix vs the drone position: 0.5 deg tilt at 100 m moves the im
 GEOD = Geod(ellps="WGS84")
 
 
-@pytest.fixture(autouse=True)
-def restore_mapdb_logger():
-    """The CLI group configures the `mapdb` logger with the runner's stderr; undo it afterwards."""
-    lg = logging.getLogger("mapdb")
-    handlers, level = lg.handlers[:], lg.level
-    yield
-    lg.handlers[:], lg.level = handlers, level
-
-
-def run(*args):
-    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
-
-
-def one_error_line(result) -> str:
-    """Exit 1, no traceback, and stderr is exactly one `Error: ...` line (run with -q)."""
-    assert result.exit_code == 1, (result.exit_code, result.output)
-    assert "Traceback" not in result.output
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("Error: "), result.stderr
-    return lines[0]
 
 
 def _write_map(path: Path, rgb: np.ndarray) -> Path:

@@ -19,25 +19,11 @@ import argparse
 import time
 from typing import Callable, Dict, List
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
 from mapdb import coarse
 from mapdb.models import sascm
-
-
-def conv4d_naive(x, w, b):
-    """k^4 shifted slices, each contracted with its (Cout, Cin) tap matrix (einsum)."""
-    bs, ci, *s = x.shape
-    co, _, k = w.shape[:3]
-    p = k // 2
-    xp = F.pad(x, (p,) * 8)
-    out = torch.zeros(bs, co, *s, dtype=x.dtype)
-    for o in np.ndindex(k, k, k, k):
-        sl = xp[:, :, o[0]:o[0] + s[0], o[1]:o[1] + s[1], o[2]:o[2] + s[2], o[3]:o[3] + s[3]]
-        out += torch.einsum("oi,bi...->bo...", w[(slice(None), slice(None)) + o], sl)
-    return out if b is None else out + b.view(1, -1, 1, 1, 1, 1)
 
 
 def conv4d_conv2d_loop(x, w, b):
@@ -81,7 +67,7 @@ IMPLS: Dict[str, Callable] = {
     "conv3d_loop": coarse._conv4d_conv3d_loop,
     "conv2d_loop": conv4d_conv2d_loop,
     "unfold_matmul": conv4d_unfold_matmul,
-    "naive": conv4d_naive,
+    "naive": coarse.conv4d_reference,
 }
 
 
@@ -101,7 +87,7 @@ def check_impls(names: List[str]) -> None:
         x = torch.rand(1, ci, 4, 5, 3, 6, generator=g)
         w = torch.randn(co, ci, 3, 3, 3, 3, generator=g) * 0.1
         b = torch.randn(co, generator=g)
-        ref = conv4d_naive(x.double(), w.double(), b.double()).float()
+        ref = coarse.conv4d_reference(x.double(), w.double(), b.double()).float()
         for n in names:
             err = (IMPLS[n](x, w, b) - ref).abs().max().item()
             if err > 1e-5:
