@@ -120,7 +120,7 @@ def detect_from_outputs(feats: torch.Tensor, kpt_logits: torch.Tensor, reliabili
         raise InputError(f"detect_on must be 'kr' or 'k', got {conf['detect_on']!r}")
     det = score if conf["detect_on"] == "kr" else k[0, 0]
     nms = int(conf["nms_px"])
-    peak = F.max_pool2d(det[None, None], nms, stride=1, padding=nms // 2)[0, 0]
+    peak = _max_filter(det, nms)
     keep = (det == peak) & (det > float(conf["threshold"]))
     # valid window: region, inside the image, away from its edges (padding or crop artefacts)
     x0, y0, x1, y1 = _clip_box(region, w, h)
@@ -137,6 +137,15 @@ def detect_from_outputs(feats: torch.Tensor, kpt_logits: torch.Tensor, reliabili
     desc = F.normalize(desc, dim=1)
     return {"keypoints": xy.cpu().numpy(), "scores": s[order].cpu().numpy().astype(np.float32),
             "descriptors": desc.cpu().numpy().astype(np.float32)}
+
+
+def _max_filter(x: torch.Tensor, size: int) -> torch.Tensor:
+    """size x size running maximum of a 2-D map (NMS). On CPU, OpenCV's dilation gives the same
+    result about 100x faster than torch's stride-1 max_pool2d."""
+    if x.device.type == "cpu" and x.dtype == torch.float32:
+        kernel = np.ones((size, size), np.uint8)
+        return torch.from_numpy(cv2.dilate(np.ascontiguousarray(x.numpy()), kernel))
+    return F.max_pool2d(x[None, None], size, stride=1, padding=size // 2)[0, 0]
 
 
 def _to_tensor(image: Image) -> torch.Tensor:
@@ -208,17 +217,38 @@ def mutual_nn(d0: Union[np.ndarray, torch.Tensor], d1: Union[np.ndarray, torch.T
               min_cossim: float = default_conf["min_cossim"]) -> np.ndarray:
     """Mutual nearest neighbours of L2-normalised descriptors (N, D), (M, D) -> (K, 2) int64
     index pairs (i in d0, j in d1) with cosine > min_cossim (min_cossim <= -1: no check)."""
+    return mutual_nn_rows(d0, d1, [np.arange(len(d0))], min_cossim)[0]
+
+
+def mutual_nn_rows(d0: Union[np.ndarray, torch.Tensor], d1: Union[np.ndarray, torch.Tensor],
+                   rows: Sequence[np.ndarray],
+                   min_cossim: float = default_conf["min_cossim"]) -> list[np.ndarray]:
+    """`mutual_nn(d0[r], d1)` for every index array r in `rows`, pairs indexing the whole d0.
+
+    One similarity matrix serves all subsets: a row's nearest neighbour in d1 does not depend on
+    the subset, and the mutual check only needs the columns those rows point to (a reduction
+    along rows of a (cols, |r|) product, which is several times faster than an argmax down the
+    columns of the big matrix).
+    """
     a = torch.as_tensor(d0, dtype=torch.float32)
     b = torch.as_tensor(d1, dtype=torch.float32)
+    empty = np.zeros((0, 2), np.int64)
     if len(a) == 0 or len(b) == 0:
-        return np.zeros((0, 2), np.int64)
-    sim = a @ b.t()
-    best, j = sim.max(dim=1)
-    i = torch.arange(len(a))
-    keep = sim.argmax(dim=0)[j] == i
-    if min_cossim > -1:
-        keep &= best > min_cossim
-    return torch.stack([i[keep], j[keep]], dim=1).numpy().astype(np.int64)
+        return [empty for _ in rows]
+    best, j = (a @ b.t()).max(dim=1)
+    out = []
+    for r in rows:
+        r = torch.as_tensor(np.asarray(r, np.int64))
+        if len(r) == 0:
+            out.append(empty)
+            continue
+        cols, inv = torch.unique(j[r], return_inverse=True)
+        back = (b[cols] @ a[r].t()).argmax(dim=1)  # best row of r for each column
+        keep = back[inv] == torch.arange(len(r))
+        if min_cossim > -1:
+            keep &= best[r] > min_cossim
+        out.append(torch.stack([r[keep], j[r][keep]], dim=1).numpy().astype(np.int64))
+    return out
 
 
 def _ransac_flag(name: str) -> int:
