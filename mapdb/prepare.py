@@ -32,20 +32,25 @@ def nearest_level(frame_gsd: float, levels: Sequence[float]) -> int:
     return int(np.argmin([abs(math.log(frame_gsd / g)) for g in levels]))
 
 
-def yaw_hypotheses(prior: Optional[float], n_sweep: int) -> list[float]:
-    """Rotation hypotheses in the order they are tried: prior, prior+180, then an even sweep.
+def yaw_hypotheses(prior: Optional[float], n_sweep: int, first: Optional[float] = None,
+                   tol_deg: float = 1e-6) -> list[float]:
+    """Rotation hypotheses in the order they are tried: `first` (the prior corrected by an offset
+    an earlier frame verified), the prior, prior+180, then an even sweep of n_sweep steps.
 
-    Without a prior the sweep starts at north. Angles are normalised to [0, 360).
+    Without a prior the sweep starts at north (or at `first`). A hypothesis within `tol_deg` of an
+    earlier one is dropped. Angles are normalised to [0, 360).
     """
     n_sweep = max(int(n_sweep), 1)
     base = 0.0 if prior is None else float(prior)
-    order = [base] if prior is None else [base, base + 180.0]
+    order = [] if first is None else [float(first)]
+    order += [base] if prior is None else [base, base + 180.0]
     step = 360.0 / n_sweep
-    order += [base + k * step for k in range(1, n_sweep)]
+    start = base if first is None or prior is not None else float(first)
+    order += [start + k * step for k in range(1, n_sweep)]
     out: list[float] = []
     for a in order:
         a = a % 360.0
-        if all(min(abs(a - b), 360 - abs(a - b)) > 1e-6 for b in out):
+        if all(min(abs(a - b), 360 - abs(a - b)) > tol_deg for b in out):
             out.append(a)
     return out
 

@@ -16,7 +16,7 @@ import math
 import time
 from collections import OrderedDict
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from pprint import pformat
 from typing import Optional
@@ -39,20 +39,24 @@ default_conf = {
     "distinct_m": 15.0,  # "other place": a verified position farther than this from the best
     "accept_inliers": 40,  # stop trying yaw hypotheses once a fix is this well verified
     "rotations": 8,  # yaw sweep size (the prior, its opposite, then 360/rotations steps)
+    "sweep": "auto",  # with a logged yaw: 'auto' sweeps until a fix verified the log's offset,
+    # then tries only the likely hypotheses; 'always'; 'never' (prior and opposite only)
+    "yaw_tol_deg": 10.0,  # hypotheses closer than this to an earlier one are not tried again
     "sweep_factor": 2.0,  # with a logged yaw, swept (non-prior) hypotheses need this x min_inliers
     "gsd": None,  # frame ground resolution override, m/px
     "region_margin": 1.5,  # region B side = region A side x margin (+ 2 coarse cells)
     "scale_tol": 1.6,  # accepted homography scale range when the frame's gsd is known
     "max_aniso": 2.0,  # accepted homography anisotropy (shear) at the frame centre
     "max_rot_deg": 30.0,  # accepted residual rotation (at least half the sweep step + 7.5)
+    "windows": 3,  # when the whole frame fails, verify a windows x windows grid of sub-windows
     "fine": {},  # mapdb.fine conf overrides
     "tile_cache": 64,  # decoded tiles (and their fine features) kept in memory
     "dense_cache": 1024,  # tiles' dense features kept in memory (float16, ~128 KB each)
     "matcher": "xfeat",  # fine matcher: 'xfeat' (mutual NN), 'lighterglue', or 'sift' (baseline)
     "retrieval_only": False,  # ablation: report the retrieved tile's centre, no matching
-    "fine_min_px": 256,  # upsample regions A/B until the frame's short side has this many px
+    "fine_min_px": 320,  # upsample regions A/B until the frame's short side has this many px
     "fine_max_up": 4.0,  # ... by at most this factor
-    "fine_tile_max_kp": 8192,  # keypoints of an upsampled tile (top_k x f^2, capped)
+    "fine_max_kp": 8192,  # keypoints of an upsampled tile (top_k x f^2, capped)
     "weights": None,  # backbone weights file for presets the user supplies
     "decode_max_side": None,  # decode photos at most this big (None: what the pack level needs)
 }
@@ -67,6 +71,7 @@ class Candidate:
     h: Optional[np.ndarray] = None
     center_px: Optional[tuple[float, float]] = None  # frame centre in tile px
     yaw: Optional[float] = None
+    window: bool = False  # verified on a sub-window of the frame, not the whole frame
 
 
 @dataclass
@@ -113,6 +118,7 @@ class Localizer:
         self._tiles: OrderedDict = OrderedDict()
         self._fine: OrderedDict = OrderedDict()
         self._dense: OrderedDict = OrderedDict()
+        self._yaw_offset: Optional[float] = None  # verified (true - logged) yaw of the last fix
         logger.debug("query conf\n%s", pformat(self.conf))
 
     def _check_models(self, info: dict) -> None:
@@ -172,10 +178,7 @@ class Localizer:
         else:
             from mapdb import fine
 
-            # keep the keypoint density of an unscaled tile
-            top_k = int(min(self.conf["fine_tile_max_kp"],
-                            fine.default_conf["top_k"] * f * f))
-            feats = fine.detect(self.fine_model, img, {**self.conf["fine"], "top_k": top_k})
+            feats = fine.detect(self.fine_model, img, {**self.conf["fine"], "top_k": self._top_k(f)})
         feats = _keep_inside(feats, mask)
         self._fine[key] = feats
         if len(self._fine) > self.conf["tile_cache"]:
@@ -222,7 +225,8 @@ class Localizer:
             max_side = c["decode_max_side"]
             if max_side is None and frame_gsd is not None and frame.width:
                 # decode just big enough for the pack level: 4000 px photos decode 8x faster
-                max_side = int(2 * max(frame.width, frame.height or 0) * frame_gsd / self.levels[level])
+                max_side = int(c["fine_max_up"] * max(frame.width, frame.height or 0) * frame_gsd
+                               / self.levels[level])
             image = flightlog.load_image(frame, max_side=max_side)
         full_w = frame.width or image.shape[1]
         decoded_scale = image.shape[1] / full_w  # decode may have shrunk the image
@@ -236,17 +240,27 @@ class Localizer:
         verified: list[Candidate] = []
         for level, fgsd, scale_range in plans:
             img_gsd = fgsd / decoded_scale
-            hyps = prepare.yaw_hypotheses(frame.yaw_deg, c["rotations"])
+            first = None
+            if frame.yaw_deg is not None and self._yaw_offset is not None:
+                first = frame.yaw_deg + self._yaw_offset
+            tol = c["yaw_tol_deg"]
+            n_likely = len(prepare.yaw_hypotheses(frame.yaw_deg, 1, first, tol))
+            hyps = prepare.yaw_hypotheses(frame.yaw_deg, c["rotations"], first, tol)
+            if frame.yaw_deg is not None and not self._sweep_needed():
+                hyps = hyps[:n_likely]
             for k, yaw in enumerate(hyps):
                 with timer("prepare"):
                     prep = prepare.prepare(image, img_gsd, level, self.levels[level], yaw)
-                # With a logged yaw, the prior and its opposite are likely; every further swept
-                # hypothesis is another chance for a false match, so it must be better verified.
-                sweep = frame.yaw_deg is not None and k >= 2
-                need = c["min_inliers"] * (c["sweep_factor"] if sweep else 1.0)
-                for cand in self._try(prep, image, img_gsd, timer, scale_range):
+                # With a logged yaw, the prior (corrected by the flight's verified offset) and its
+                # opposite are likely; every further swept hypothesis is another chance for a
+                # false match, so it must be better verified.
+                sweep = frame.yaw_deg is not None and k >= n_likely
+                # sub-windows multiply the tries: only for the likely hypotheses
+                windows = c["windows"] if not sweep else 0
+                for cand in self._try(prep, image, img_gsd, timer, scale_range, windows):
                     verified.append(cand)
-                    if cand.inliers < need:
+                    extra = sweep or cand.window
+                    if cand.inliers < c["min_inliers"] * (c["sweep_factor"] if extra else 1.0):
                         continue
                     if best is None or cand.score > best.score:
                         best, best_level = cand, level
@@ -265,7 +279,19 @@ class Localizer:
             return Fix(frame.name, "ambiguous", inliers=best.inliers, score=best.score, tile=best.tile,
                        message=f"{best.inliers} inliers at tile {best.tile} but {rival.inliers} at "
                        f"tile {rival.tile}, elsewhere")
-        return self._fix(frame, best, best_level)
+        fix = self._fix(frame, best, best_level)
+        if frame.yaw_deg is not None and fix.yaw_deg is not None:
+            # a compass or gimbal offset persists along a pass: try it first on the next frame
+            self._yaw_offset = (fix.yaw_deg - frame.yaw_deg) % 360.0
+        return fix
+
+    def _sweep_needed(self) -> bool:
+        """Sweep rotations beyond the likely ones? 'auto': until a fix has verified how the
+        flight's logged yaw relates to the truth (then the likely hypotheses cover it)."""
+        mode = self.conf["sweep"]
+        if mode not in ("auto", "always", "never"):
+            raise MapdbError(f"sweep must be 'auto', 'always' or 'never', got {mode!r}")
+        return mode == "always" or (mode == "auto" and self._yaw_offset is None)
 
     def _world(self, cand: Candidate) -> np.ndarray:
         from mapdb import localize
@@ -292,6 +318,14 @@ class Localizer:
                    yaw_deg=None if cand.yaw is None else round(cand.yaw, 1), inliers=cand.inliers,
                    score=round(cand.score, 3), tile=cand.tile)
 
+    def _top_k(self, f: float) -> int:
+        """Keypoints of a tile upsampled by f: the density of an unscaled one, capped. (The
+        frame keeps top_k: denser frame keypoints cost f^4 in matching for little gain.)"""
+        from mapdb import fine
+
+        top_k = self.conf["fine"].get("top_k", fine.default_conf["top_k"])
+        return int(min(self.conf["fine_max_kp"], top_k * f * f))
+
     def _features(self, image: np.ndarray, region=None) -> dict:
         from mapdb import fine, sift
 
@@ -313,26 +347,28 @@ class Localizer:
         return fine.mutual_nn(fa["descriptors"], fb["descriptors"],
                               self.conf["fine"].get("min_cossim", fine.default_conf["min_cossim"]))
 
-    def fine_factor(self, prep, image_gsd: float) -> float:
+    def fine_factor(self, prep, image: np.ndarray, image_gsd: float) -> float:
         """Upsampling of frame and tile regions for fine matching.
 
         XFeat describes 8x8 cells: a frame only ~100 px across at the pack's resolution has too few
         of them. When the frame itself is sharper than the pack, match both at a finer scale so the
-        frame's short side reaches `fine_min_px`, never finer than the frame's own pixels.
+        frame's short side reaches `fine_min_px`, never finer than the frame's own pixels. The
+        frame's own short side counts, not the rotated canvas (45 degrees would halve f).
         """
         c = self.conf
-        short = min(prep.image.shape[:2])
+        short = min(image.shape[:2]) * image_gsd / prep.gsd
         f = min(c["fine_max_up"], max(1.0, c["fine_min_px"] / max(short, 1)), prep.gsd / image_gsd)
         # quarter-octave steps, so tile features computed at one scale serve many frames
         return float(2 ** (math.floor(4 * math.log2(max(f, 1.0)) + 1e-9) / 4))
 
     def _try(self, prep, image: np.ndarray, image_gsd: float, timer: Timer,
-             scale_range) -> list[Candidate]:
+             scale_range, windows: int = 0) -> list[Candidate]:
         """Retrieve and verify the top-k tiles for one prepared (scaled, rotated) hypothesis;
-        returns the candidates that passed verification."""
+        returns the candidates that passed verification. `windows` > 1: a candidate the whole
+        frame does not verify is retried on windows x windows sub-windows of the frame."""
         import torch
 
-        from mapdb import coarse, extract, fine, localize, prepare
+        from mapdb import coarse, extract, localize, prepare
         from mapdb import index as faiss_index
 
         c = self.conf
@@ -368,7 +404,7 @@ class Localizer:
             top.center_px = (self.tile_px / 2.0, self.tile_px / 2.0)
             top.score = top.retrieval
             return [top]
-        f = self.fine_factor(prep, image_gsd)
+        f = self.fine_factor(prep, image, image_gsd)
         with timer("fine"):
             prep_f = prep if f == 1 else prepare.prepare(image, image_gsd, prep.level, prep.gsd / f,
                                                          prep.yaw_deg)
@@ -399,25 +435,84 @@ class Localizer:
                 if len(tf["keypoints"]) < 4:
                     continue
                 size_b = (int(self.tile_px * f), int(self.tile_px * f))
-                pairs = self._match(fr, tf, prep_f.image.shape[1::-1], size_b)
-                if len(pairs) < 4:
+                hits = [self._verify(fr, tf, prep_f, f, size_b, scale_range)]
+                if windows and (hits[0] is None or hits[0][0] < c["min_inliers"]):
+                    # Distractors (forest canopy, whose relief defeats one homography; moved
+                    # objects) steal the mutual nearest neighbours of the keypoints that do match:
+                    # verify sub-windows of the frame on their own, searching the whole tile (the
+                    # coarse region came from the whole frame). More tries, more chances of a
+                    # chance fit: a window's fix needs sweep_factor x the inliers (_localize).
+                    rows = [np.flatnonzero(_in_box(fr["keypoints"], win))
+                            for win in _windows(prep_f.image.shape[:2], windows)]
+                    rows = [r for r in rows if len(r) >= 8]
+                    best_w = None
+                    for pairs in self._match_rows(fr, tall, rows, prep_f.image.shape[1::-1], size_b):
+                        w_hit = self._verify_pairs(fr, tall, pairs, prep_f, f, scale_range)
+                        if w_hit is not None and (best_w is None or w_hit[0] > best_w[0]):
+                            best_w = w_hit
+                    hits.append(best_w)
+            for hit, window in zip(hits, (False, True)):
+                if hit is None:
                     continue
-                k0 = fr["keypoints"][pairs[:, 0]]
-                k1 = tf["keypoints"][pairs[:, 1]]  # tile px at the fine scale f
-                h, inl = fine.estimate_homography(k0, k1, {**fine.default_conf, **c["fine"]})
-                max_rot = max(c["max_rot_deg"], 180.0 / max(c["rotations"], 1) + 7.5)
-                if not localize.plausible(h, prep_f.center, scale_range, c["max_aniso"], max_rot):
-                    continue
-                center = localize.project(h, prep_f.center) / f
-                if not (0 <= center[0] <= self.tile_px and 0 <= center[1] <= self.tile_px):
-                    continue  # the frame centre must land on the verified tile
-                n_in = int(inl.sum())
-                cand.inliers, cand.h = n_in, h
-                cand.center_px = (float(center[0]), float(center[1]))
-                cand.yaw = localize.estimated_yaw(prep.yaw_deg, h, prep_f.center)
-                cand.score = n_in + cand.retrieval  # inliers dominate; retrieval breaks ties
-                verified.append(cand)
+                n_in, h, center = hit
+                one = replace(cand, inliers=n_in, h=h, window=window,
+                              center_px=(float(center[0]), float(center[1])),
+                              yaw=localize.estimated_yaw(prep.yaw_deg, h, prep_f.center),
+                              score=n_in + cand.retrieval)  # inliers dominate; retrieval: ties
+                verified.append(one)
         return verified
+
+    def _verify(self, fr: dict, tf: dict, prep_f, f: float, size_b, scale_range):
+        """Match frame keypoints `fr` to tile keypoints `tf` (both at the fine scale f) and check
+        the homography: (inliers, H, frame centre in tile px), or None."""
+        pairs = self._match(fr, tf, prep_f.image.shape[1::-1], size_b)
+        return self._verify_pairs(fr, tf, pairs, prep_f, f, scale_range)
+
+    def _match_rows(self, fr: dict, tf: dict, rows: list, size_a, size_b) -> list:
+        """Pairs for each subset `rows` of the frame keypoints (indices into fr)."""
+        from mapdb import fine
+
+        if self.conf["matcher"] == "xfeat":  # one similarity matrix for all subsets
+            return fine.mutual_nn_rows(fr["descriptors"], tf["descriptors"], rows,
+                                       self.conf["fine"].get("min_cossim",
+                                                             fine.default_conf["min_cossim"]))
+        out = []
+        for r in rows:
+            pairs = self._match(_subset(fr, r), tf, size_a, size_b)
+            out.append(np.c_[r[pairs[:, 0]], pairs[:, 1]] if len(pairs) else pairs)
+        return out
+
+    def _verify_pairs(self, fr: dict, tf: dict, pairs: np.ndarray, prep_f, f: float, scale_range):
+        from mapdb import fine, localize
+
+        c = self.conf
+        if len(pairs) < 4:
+            return None
+        k0 = fr["keypoints"][pairs[:, 0]]
+        k1 = tf["keypoints"][pairs[:, 1]]  # tile px at the fine scale f
+        h, inl = fine.estimate_homography(k0, k1, {**fine.default_conf, **c["fine"]})
+        max_rot = max(c["max_rot_deg"], 180.0 / max(c["rotations"], 1) + 7.5)
+        if not localize.plausible(h, prep_f.center, scale_range, c["max_aniso"], max_rot):
+            return None
+        center = localize.project(h, prep_f.center) / f
+        if not (0 <= center[0] <= self.tile_px and 0 <= center[1] <= self.tile_px):
+            return None  # the frame centre must land on the verified tile
+        return int(inl.sum()), h, center
+
+
+def _windows(hw: tuple[int, int], grid: int) -> list[tuple[float, float, float, float]]:
+    """Overlapping sub-windows of an image (x0, y0, x1, y1): a grid x grid lattice of windows
+    2/grid of the side, half-overlapping. None for grid < 2."""
+    if grid < 2:
+        return []
+    h, w = hw
+    sx, sy = w / grid, h / grid
+    out = []
+    for gy in range(grid):
+        for gx in range(grid):
+            out.append((max(0.0, (gx - 0.5) * sx), max(0.0, (gy - 0.5) * sy),
+                        min(float(w), (gx + 1.5) * sx), min(float(h), (gy + 1.5) * sy)))
+    return out
 
 
 def _crop_mask(mask: np.ndarray, offset: tuple[int, int], size: int) -> np.ndarray:

@@ -51,6 +51,18 @@ def test_hypotheses_are_normalised_to_0_360(prior, first, second):
     assert all(0.0 <= h < 360.0 for h in hyps)
 
 
+def test_a_verified_offset_is_tried_first_and_near_duplicates_dropped():
+    # the last fix said the log is ~177 deg off: prior + offset first, then prior, then the sweep
+    hyps = yaw_hypotheses(220.0, 8, first=220.0 + 177.0, tol_deg=10.0)
+    assert hyps[:2] == pytest.approx([37.0, 220.0])
+    assert all(_ang_dist(h, 40.0) > 10.0 for h in hyps[1:])  # prior + 180 is within 10 deg of it
+    assert all(_ang_dist(a, b) > 10.0 for i, a in enumerate(hyps) for b in hyps[:i])
+    # the likely set alone (a sweep of 1) is what a verified flight tries
+    assert yaw_hypotheses(220.0, 1, first=300.0, tol_deg=10.0) == pytest.approx([300.0, 220.0, 40.0])
+    # without a logged yaw, `first` starts the sweep
+    assert yaw_hypotheses(None, 4, first=30.0) == pytest.approx([30.0, 0.0, 120.0, 210.0, 300.0])
+
+
 def test_degenerate_sweep_sizes():
     assert yaw_hypotheses(10.0, 1) == pytest.approx([10.0, 190.0])
     assert yaw_hypotheses(10.0, 0) == pytest.approx([10.0, 190.0])  # clamped to 1

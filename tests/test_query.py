@@ -15,6 +15,7 @@ import csv
 import json
 import shutil
 import xml.etree.ElementTree as ET
+from dataclasses import asdict
 from pathlib import Path
 
 import h5py
@@ -226,6 +227,40 @@ def test_a_prior_wrong_by_180_degrees_still_localizes(scene, tmp_path):
     _check_localized(read_rows(res.fixes_path), truth, min_ok=N_FRAMES - 1)
 
 
+def test_a_yaw_offset_verified_once_is_tried_first(scene, tmp_path):
+    """A compass 90 deg off: neither the prior nor its opposite. The sweep finds the first frame;
+    its fix tells the offset, which the next frames try first (no sweep needed any more)."""
+    from mapdb.flightlog import read_flight
+    from mapdb.query import Localizer
+
+    pack, flight, truth = scene
+    off = write_rows(flight.parent / "off90.csv",
+                     [{**r, "yaw_deg": str(float(r["yaw_deg"]) - 90.0)} for r in truth])
+    frames = read_flight(off)
+    loc = Localizer(pack)
+    assert loc._sweep_needed()
+    fixes = [loc.localize(f) for f in frames]
+    ok = [(asdict(fx), t) for fx, t in zip(fixes, truth) if fx.status == "ok"]
+    assert len(ok) >= N_FRAMES - 1, [(fx.image, fx.status, fx.inliers) for fx in fixes]
+    assert all(error_m(fx, t) < MAX_ERR_M for fx, t in ok)
+    assert yaw_diff(loc._yaw_offset, 90.0) < 10.0 and not loc._sweep_needed()
+    # without the sweep and before any verified offset, a 90 deg error is not found
+    never = Localizer(pack, {"sweep": "never"})
+    assert never.localize(frames[0]).status in ("no_match", "ambiguous")
+
+
+def test_sub_windows_tile_the_frame_with_half_overlap():
+    from mapdb.query import _windows
+
+    assert _windows((300, 450), 1) == [] and _windows((300, 450), 0) == []
+    wins = _windows((300, 450), 3)
+    assert len(wins) == 9
+    assert wins[0] == pytest.approx((0.0, 0.0, 225.0, 150.0))  # clipped at the frame's corner
+    assert wins[4] == pytest.approx((75.0, 50.0, 375.0, 250.0))  # centre: 2/3 of each side
+    assert wins[8] == pytest.approx((225.0, 150.0, 450.0, 300.0))
+    assert all(0 <= x0 < x1 <= 450 and 0 <= y0 < y1 <= 300 for x0, y0, x1, y1 in wins)
+
+
 # -- variants ------------------------------------------------------------------------------------
 
 
@@ -372,6 +407,6 @@ def test_brighton_photos_against_their_orthophoto(shared_data, tmp_path):
     inside = [n for n in gt if gt[n]["center_inside_ortho"] == "True"]
     assert len(inside) == 17
     good = [n for n in inside if err.get(n) is not None and err[n] <= 3.0]
-    assert len(good) >= 12, good
+    assert len(good) >= 13, good
     false = {n: e for n, e in err.items() if e is not None and e > 25.0}
     assert not false, f"false fixes: {false}"
