@@ -72,6 +72,12 @@ class Candidate:
     center_px: Optional[tuple[float, float]] = None  # frame centre in tile px
     yaw: Optional[float] = None
     window: bool = False  # verified on a sub-window of the frame, not the whole frame
+    factor: float = 1.0  # its inlier bar is min_inliers x this (swept yaw, sub-window: more tries)
+
+    @property
+    def evidence(self) -> float:
+        """Inliers in units of its own bar: a fix from a try among many counts for less."""
+        return self.inliers / self.factor
 
 
 @dataclass
@@ -241,9 +247,11 @@ class Localizer:
         for level, fgsd, scale_range in plans:
             img_gsd = fgsd / decoded_scale
             first = None
-            if frame.yaw_deg is not None and self._yaw_offset is not None:
-                first = frame.yaw_deg + self._yaw_offset
             tol = c["yaw_tol_deg"]
+            off = self._yaw_offset
+            # a small offset is the noise of the last estimate: the log itself is the better prior
+            if frame.yaw_deg is not None and off is not None and min(off, 360.0 - off) > tol:
+                first = frame.yaw_deg + off
             n_likely = len(prepare.yaw_hypotheses(frame.yaw_deg, 1, first, tol))
             hyps = prepare.yaw_hypotheses(frame.yaw_deg, c["rotations"], first, tol)
             if frame.yaw_deg is not None and not self._sweep_needed():
@@ -258,9 +266,9 @@ class Localizer:
                 # sub-windows multiply the tries: only for the likely hypotheses
                 windows = c["windows"] if not sweep else 0
                 for cand in self._try(prep, image, img_gsd, timer, scale_range, windows):
+                    cand.factor = c["sweep_factor"] if (sweep or cand.window) else 1.0
                     verified.append(cand)
-                    extra = sweep or cand.window
-                    if cand.inliers < c["min_inliers"] * (c["sweep_factor"] if extra else 1.0):
+                    if cand.inliers < c["min_inliers"] * cand.factor:
                         continue
                     if best is None or cand.score > best.score:
                         best, best_level = cand, level
@@ -274,7 +282,7 @@ class Localizer:
             return Fix(frame.name, "no_match", inliers=n, tile=-1 if top is None else top.tile,
                        message=f"best candidate has {n} plausible inliers, not enough")
         rival = self._rival(best, verified)
-        if rival is not None and rival.inliers > c["distinct_ratio"] * best.inliers:
+        if rival is not None and rival.evidence > c["distinct_ratio"] * best.evidence:
             # Two places explain the frame about equally well: a guess, not a fix.
             return Fix(frame.name, "ambiguous", inliers=best.inliers, score=best.score, tile=best.tile,
                        message=f"{best.inliers} inliers at tile {best.tile} but {rival.inliers} at "
@@ -306,7 +314,7 @@ class Localizer:
         far = self.conf["distinct_m"]
         others = [v for v in verified if v is not best and v.center_px is not None
                   and np.hypot(*(self._world(v) - here)) > far]
-        return max(others, key=lambda v: v.inliers, default=None)
+        return max(others, key=lambda v: v.evidence, default=None)
 
     def _fix(self, frame: Frame, cand: Candidate, level: int) -> Fix:
         from mapdb import geo, localize
