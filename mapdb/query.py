@@ -256,15 +256,21 @@ class Localizer:
             hyps = prepare.yaw_hypotheses(frame.yaw_deg, c["rotations"], first, tol)
             if frame.yaw_deg is not None and not self._sweep_needed():
                 hyps = hyps[:n_likely]
-            for k, yaw in enumerate(hyps):
+            # Pass 1, the whole frame under every hypothesis. Pass 2, only when nothing verified:
+            # sub-windows under the likely hypotheses (they multiply the tries).
+            tries = [(k, yaw, 0) for k, yaw in enumerate(hyps)]
+            likely = hyps if frame.yaw_deg is None else hyps[:n_likely]
+            if c["windows"] > 1:
+                tries += [(k, yaw, c["windows"]) for k, yaw in enumerate(likely)]
+            for k, yaw, windows in tries:
+                if windows and best is not None:
+                    break
                 with timer("prepare"):
                     prep = prepare.prepare(image, img_gsd, level, self.levels[level], yaw)
                 # With a logged yaw, the prior (corrected by the flight's verified offset) and its
                 # opposite are likely; every further swept hypothesis is another chance for a
                 # false match, so it must be better verified.
                 sweep = frame.yaw_deg is not None and k >= n_likely
-                # sub-windows multiply the tries: only for the likely hypotheses
-                windows = c["windows"] if not sweep else 0
                 for cand in self._try(prep, image, img_gsd, timer, scale_range, windows):
                     cand.factor = c["sweep_factor"] if (sweep or cand.window) else 1.0
                     verified.append(cand)
@@ -372,8 +378,8 @@ class Localizer:
     def _try(self, prep, image: np.ndarray, image_gsd: float, timer: Timer,
              scale_range, windows: int = 0) -> list[Candidate]:
         """Retrieve and verify the top-k tiles for one prepared (scaled, rotated) hypothesis;
-        returns the candidates that passed verification. `windows` > 1: a candidate the whole
-        frame does not verify is retried on windows x windows sub-windows of the frame."""
+        returns the candidates that passed verification. `windows` > 1: verify windows x windows
+        sub-windows of the frame instead of the whole frame."""
         import torch
 
         from mapdb import coarse, extract, localize, prepare
@@ -443,8 +449,9 @@ class Localizer:
                 if len(tf["keypoints"]) < 4:
                     continue
                 size_b = (int(self.tile_px * f), int(self.tile_px * f))
-                hits = [self._verify(fr, tf, prep_f, f, size_b, scale_range)]
-                if windows and (hits[0] is None or hits[0][0] < c["min_inliers"]):
+                if not windows:
+                    hits = [self._verify(fr, tf, prep_f, f, size_b, scale_range), None]
+                else:
                     # Distractors (forest canopy, whose relief defeats one homography; moved
                     # objects) steal the mutual nearest neighbours of the keypoints that do match:
                     # verify sub-windows of the frame on their own, searching the whole tile (the
@@ -458,7 +465,7 @@ class Localizer:
                         w_hit = self._verify_pairs(fr, tall, pairs, prep_f, f, scale_range)
                         if w_hit is not None and (best_w is None or w_hit[0] > best_w[0]):
                             best_w = w_hit
-                    hits.append(best_w)
+                    hits = [None, best_w]
             for hit, window in zip(hits, (False, True)):
                 if hit is None:
                     continue
