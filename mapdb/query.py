@@ -442,6 +442,8 @@ class Localizer:
                         cx = (col + 0.5) * stride + (prep.center[0] - ox - dense.shape[1] * stride / 2)
                         half = side * c["region_margin"] / 2 + 2 * stride
                         b_box = (cx - half, cy - half, cx + half, cy + half)
+                        if windows == 0 and self._seen(cand.tile, (cx, cy), verified):
+                            continue
             with timer("tile"):
                 tall = self.tile_fine(cand.tile, f)
             with timer("fine"):
@@ -476,6 +478,15 @@ class Localizer:
                               score=n_in + cand.retrieval)  # inliers dominate; retrieval: ties
                 verified.append(one)
         return verified
+
+    def _seen(self, tile: int, center_px, verified: list[Candidate]) -> bool:
+        """Overlapping tiles show the same ground: a candidate whose coarse match puts the frame
+        where an earlier candidate already verified it well adds nothing (not even a rival)."""
+        from mapdb import localize
+
+        here = np.array(localize.tile_to_world(self.pack.spec(tile).transform, center_px))
+        return any(v.inliers >= self.conf["accept_inliers"]
+                   and np.hypot(*(self._world(v) - here)) <= self.conf["distinct_m"] for v in verified)
 
     def _verify(self, fr: dict, tf: dict, prep_f, f: float, size_b, scale_range):
         """Match frame keypoints `fr` to tile keypoints `tf` (both at the fine scale f) and check
