@@ -94,7 +94,9 @@ class Timer:
 
 
 class Localizer:
-    """Holds the pack, the models and the caches; `localize(frame)` -> Fix."""
+    """Holds the pack, the models and the caches; `localize(frame)` -> Fix. Frames are expected
+    in flight order (a verified yaw offset carries to the next frame); call `new_flight()` between
+    flights."""
 
     def __init__(self, pack_path: Path, conf: Optional[dict] = None, device: str = "cpu"):
         from mapdb import extract
@@ -126,6 +128,11 @@ class Localizer:
         self._dense: OrderedDict = OrderedDict()
         self._yaw_offset: Optional[float] = None  # verified (true - logged) yaw of the last fix
         logger.debug("query conf\n%s", pformat(self.conf))
+
+    def new_flight(self) -> None:
+        """Forget what the previous frames taught (the yaw offset): the next frame starts a flight.
+        The pack's caches stay."""
+        self._yaw_offset = None
 
     def _check_models(self, info: dict) -> None:
         want = self.pack.manifest["models"]["backbone"]

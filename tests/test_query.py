@@ -244,6 +244,8 @@ def test_a_yaw_offset_verified_once_is_tried_first(scene, tmp_path):
     assert len(ok) >= N_FRAMES - 1, [(fx.image, fx.status, fx.inliers) for fx in fixes]
     assert all(error_m(fx, t) < MAX_ERR_M for fx, t in ok)
     assert yaw_diff(loc._yaw_offset, 90.0) < 10.0 and not loc._sweep_needed()
+    loc.new_flight()  # the offset belonged to that flight
+    assert loc._yaw_offset is None and loc._sweep_needed()
     # without the sweep and before any verified offset, a 90 deg error is not found
     never = Localizer(pack, {"sweep": "never"})
     assert never.localize(frames[0]).status in ("no_match", "ambiguous")

@@ -36,6 +36,7 @@ def main() -> None:
     fixes = []
     t = time.perf_counter()
     for _ in range(args.repeat):
+        loc.new_flight()  # the warm-up (or last repeat) taught nothing about this pass
         for fr in frames:
             fixes.append(loc.localize(fr))
     secs = time.perf_counter() - t

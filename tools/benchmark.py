@@ -267,6 +267,7 @@ def run_method(pack: Path, flights: dict[str, tuple[Path, list, Optional[set]]],
     per, n, loc_s = {}, 0, 0.0
     for col, (flight, frames, subset) in flights.items():
         t = time.perf_counter()
+        loc.new_flight()
         fixes = [loc.localize(fr) for fr in frames]
         loc_s += time.perf_counter() - t
         n += len(fixes)
