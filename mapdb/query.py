@@ -23,7 +23,7 @@ from typing import Optional
 
 import numpy as np
 
-from mapdb.errors import MapdbError, PackError
+from mapdb.errors import InputError, MapdbError, PackError
 from mapdb.types import Fix, Frame
 
 logger = logging.getLogger(__name__)
@@ -127,6 +127,7 @@ class Localizer:
         self._fine: OrderedDict = OrderedDict()
         self._dense: OrderedDict = OrderedDict()
         self._yaw_offset: Optional[float] = None  # verified (true - logged) yaw of the last fix
+        self._sweep_needed()  # a bad 'sweep' setting fails here, not on every frame
         logger.debug("query conf\n%s", pformat(self.conf))
 
     def new_flight(self) -> None:
@@ -311,7 +312,7 @@ class Localizer:
         flight's logged yaw relates to the truth (then the likely hypotheses cover it)."""
         mode = self.conf["sweep"]
         if mode not in ("auto", "always", "never"):
-            raise MapdbError(f"sweep must be 'auto', 'always' or 'never', got {mode!r}")
+            raise InputError(f"query conf: sweep must be 'auto', 'always' or 'never', got {mode!r}")
         return mode == "always" or (mode == "auto" and self._yaw_offset is None)
 
     def _world(self, cand: Candidate) -> np.ndarray:
@@ -623,7 +624,6 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
           progress: bool = True) -> QueryResult:
     """Localize every frame of `flight` against `pack` and write fixes.csv (+ GeoJSON/KML)."""
     from mapdb import export, extract, flightlog
-    from mapdb.errors import InputError
 
     fixes_path = Path(fixes_path)
     for out in [fixes_path, geojson, kml]:
