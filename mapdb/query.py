@@ -43,6 +43,7 @@ default_conf = {
     # then tries only the likely hypotheses; 'always'; 'never' (prior and opposite only)
     "yaw_tol_deg": 10.0,  # hypotheses closer than this to an earlier one are not tried again
     "sweep_factor": 2.0,  # with a logged yaw, swept (non-prior) hypotheses need this x min_inliers
+    "sweep_top_k": 2,  # ... and verify only this many candidates (long shots: spend less on them)
     "gsd": None,  # frame ground resolution override, m/px
     "region_margin": 1.5,  # region B side = region A side x margin (+ 2 coarse cells)
     "scale_tol": 1.6,  # accepted homography scale range when the frame's gsd is known
@@ -279,7 +280,8 @@ class Localizer:
                 # opposite are likely; every further swept hypothesis is another chance for a
                 # false match, so it must be better verified.
                 sweep = frame.yaw_deg is not None and k >= n_likely
-                for cand in self._try(prep, image, img_gsd, timer, scale_range, windows):
+                top_k = min(c["top_k"], c["sweep_top_k"]) if sweep else c["top_k"]
+                for cand in self._try(prep, image, img_gsd, timer, scale_range, windows, top_k):
                     cand.factor = c["sweep_factor"] if (sweep or cand.window) else 1.0
                     verified.append(cand)
                     if cand.inliers < c["min_inliers"] * cand.factor:
@@ -384,7 +386,7 @@ class Localizer:
         return float(2 ** (math.floor(4 * math.log2(max(f, 1.0)) + 1e-9) / 4))
 
     def _try(self, prep, image: np.ndarray, image_gsd: float, timer: Timer,
-             scale_range, windows: int = 0) -> list[Candidate]:
+             scale_range, windows: int = 0, top_k: Optional[int] = None) -> list[Candidate]:
         """Retrieve and verify the top-k tiles for one prepared (scaled, rotated) hypothesis;
         returns the candidates that passed verification. `windows` > 1: verify windows x windows
         sub-windows of the frame instead of the whole frame."""
@@ -394,6 +396,7 @@ class Localizer:
         from mapdb import index as faiss_index
 
         c = self.conf
+        top_k = c["top_k"] if top_k is None else top_k
         stride = self.pack.manifest["models"]["backbone"]["dense_stride"]
         with timer("retrieve"):
             side = min(self.tile_px, max(prep.image.shape[:2]))
@@ -407,20 +410,21 @@ class Localizer:
             dense = feats["dense"][0].astype(np.float32)  # (h, w, C)
             cell_valid = valid[stride // 2::stride, stride // 2::stride][:dense.shape[0], :dense.shape[1]]
             dense[~cell_valid] = 0.0
-            m = max(c["top_k"], c["rerank_m"] if c["rerank"] == "dense" else 0)
+            m = max(top_k, c["rerank_m"] if c["rerank"] == "dense" else 0)
             k_search = min(self.index.ntotal, m * len(self.levels) * 2)
             scores, ids = faiss_index.search(self.index, gdesc[None].astype(np.float32), k_search)
             cands = [Candidate(int(i), float(s)) for s, i in zip(scores[0], ids[0])
                      if i >= 0 and self.tile_levels[i] == prep.level][:m]
         if not cands:
             return []
-        if c["rerank"] == "dense" and len(cands) > c["top_k"]:
+        if c["rerank"] == "dense" and len(cands) > 1:
             with timer("rerank"):
                 cells = torch.from_numpy(dense[cell_valid])
                 tiles = torch.from_numpy(np.stack([self.tile_dense(t.tile) for t in cands]))
                 sim = coarse.chamfer_similarity(cells, tiles.flatten(1, 2).float()).numpy()
-                order = np.argsort(-sim, kind="stable")[: c["top_k"]]
+                order = np.argsort(-sim, kind="stable")
                 cands = [cands[i] for i in order]
+        cands = cands[:top_k]
         if c["retrieval_only"]:  # ablation: the retrieved tile's centre is the fix
             top = cands[0]
             top.center_px = (self.tile_px / 2.0, self.tile_px / 2.0)
