@@ -136,6 +136,9 @@ def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, we
 @click.option("--gsd", type=float, default=None, help="Frame ground resolution override, m/px.")
 @click.option("--min-inliers", type=int, default=None, help="Inliers needed for an ok fix.")
 @click.option("--rotations", type=int, default=None, help="Rotations swept when the yaw is unknown.")
+@click.option("--sweep", type=click.Choice(["auto", "always", "never"]), default=None,
+              help="With a logged yaw, sweep rotations beyond it and its opposite: auto = until a "
+              "fix has verified the log's offset (default).")
 @click.option("--coarse", type=click.Choice(["sascm", "none"]), default=None,
               help="Coarse matching (none = fine matching on the whole tile).")
 @click.option("--head", type=click.Path(path_type=Path), default=None,
@@ -147,8 +150,8 @@ def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, we
 @device_opt
 @overwrite_opt
 @clean_errors
-def query(pack, flight, fixes, geojson, kml, top_k, gsd, min_inliers, rotations, coarse, head, weights,
-          profile, threads, device, overwrite):
+def query(pack, flight, fixes, geojson, kml, top_k, gsd, min_inliers, rotations, sweep, coarse, head,
+          weights, profile, threads, device, overwrite):
     """Localize every frame of FLIGHT (a folder of photos or a flight CSV) against PACK.
 
     \b
@@ -160,7 +163,8 @@ def query(pack, flight, fixes, geojson, kml, top_k, gsd, min_inliers, rotations,
     from mapdb.query import query as run_query
 
     conf = {k: v for k, v in dict(top_k=top_k, gsd=gsd, min_inliers=min_inliers, rotations=rotations,
-                                  coarse=coarse, head=head, weights=weights).items() if v is not None}
+                                  sweep=sweep, coarse=coarse, head=head, weights=weights).items()
+            if v is not None}
     result = run_query(pack, flight, fixes, geojson=geojson, kml=kml, conf=conf, profile=profile,
                        threads=threads, device=device, overwrite=overwrite)
     click.echo(format_summary(result, profile=profile))

@@ -266,7 +266,7 @@ def test_sub_windows_tile_the_frame_with_half_overlap():
 # -- variants ------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("option", [("--top-k", "1"), ("--coarse", "none")])
+@pytest.mark.parametrize("option", [("--top-k", "1"), ("--coarse", "none"), ("--sweep", "always")])
 def test_cli_variants_run(scene, tmp_path, option):
     pack, flight, truth = scene
     short = write_rows(flight.parent / f"short{option[0]}.csv", truth[-2:])
