@@ -16,7 +16,7 @@ import math
 import time
 from collections import OrderedDict
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from pprint import pformat
 from typing import Optional
@@ -459,12 +459,10 @@ class Localizer:
             with timer("tile"):
                 tall = self.tile_fine(cand.tile, f)
             with timer("fine"):
-                tf = _subset(tall, _in_box(tall["keypoints"], tuple(v * f for v in b_box)))
-                if len(tf["keypoints"]) < 4:
-                    continue
                 size_b = (int(self.tile_px * f), int(self.tile_px * f))
                 if not windows:
-                    hits = [self._verify(fr, tf, prep_f, f, size_b, scale_range), None]
+                    tf = _subset(tall, _in_box(tall["keypoints"], tuple(v * f for v in b_box)))
+                    hit = self._verify(fr, tf, prep_f, f, size_b, scale_range)
                 else:
                     # Distractors (forest canopy, whose relief defeats one homography; moved
                     # objects) steal the mutual nearest neighbours of the keypoints that do match:
@@ -474,21 +472,19 @@ class Localizer:
                     rows = [np.flatnonzero(_in_box(fr["keypoints"], win))
                             for win in _windows(prep_f.image.shape[:2], windows)]
                     rows = [r for r in rows if len(r) >= 8]
-                    best_w = None
+                    hit = None
                     for pairs in self._match_rows(fr, tall, rows, prep_f.image.shape[1::-1], size_b):
                         w_hit = self._verify_pairs(fr, tall, pairs, prep_f, f, scale_range)
-                        if w_hit is not None and (best_w is None or w_hit[0] > best_w[0]):
-                            best_w = w_hit
-                    hits = [None, best_w]
-            for hit, window in zip(hits, (False, True)):
-                if hit is None:
-                    continue
-                n_in, h, center = hit
-                one = replace(cand, inliers=n_in, h=h, window=window,
-                              center_px=(float(center[0]), float(center[1])),
-                              yaw=localize.estimated_yaw(prep.yaw_deg, h, prep_f.center),
-                              score=n_in + cand.retrieval)  # inliers dominate; retrieval: ties
-                verified.append(one)
+                        if w_hit is not None and (hit is None or w_hit[0] > hit[0]):
+                            hit = w_hit
+            if hit is None:
+                continue
+            n_in, h, center = hit
+            cand.inliers, cand.h, cand.window = n_in, h, bool(windows)
+            cand.center_px = (float(center[0]), float(center[1]))
+            cand.yaw = localize.estimated_yaw(prep.yaw_deg, h, prep_f.center)
+            cand.score = n_in + cand.retrieval  # inliers dominate; retrieval breaks ties
+            verified.append(cand)
         return verified
 
     def _seen(self, tile: int, center_px, verified: list[Candidate]) -> bool:
@@ -503,6 +499,8 @@ class Localizer:
     def _verify(self, fr: dict, tf: dict, prep_f, f: float, size_b, scale_range):
         """Match frame keypoints `fr` to tile keypoints `tf` (both at the fine scale f) and check
         the homography: (inliers, H, frame centre in tile px), or None."""
+        if len(tf["keypoints"]) < 4:
+            return None
         pairs = self._match(fr, tf, prep_f.image.shape[1::-1], size_b)
         return self._verify_pairs(fr, tf, pairs, prep_f, f, scale_range)
 
