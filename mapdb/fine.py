@@ -216,39 +216,23 @@ def detect(model: torch.nn.Module, image: Image, conf: Optional[dict] = None,
 def mutual_nn(d0: Union[np.ndarray, torch.Tensor], d1: Union[np.ndarray, torch.Tensor],
               min_cossim: float = default_conf["min_cossim"]) -> np.ndarray:
     """Mutual nearest neighbours of L2-normalised descriptors (N, D), (M, D) -> (K, 2) int64
-    index pairs (i in d0, j in d1) with cosine > min_cossim (min_cossim <= -1: no check)."""
-    return mutual_nn_rows(d0, d1, [np.arange(len(d0))], min_cossim)[0]
+    index pairs (i in d0, j in d1) with cosine > min_cossim (min_cossim <= -1: no check).
 
-
-def mutual_nn_rows(d0: Union[np.ndarray, torch.Tensor], d1: Union[np.ndarray, torch.Tensor],
-                   rows: Sequence[np.ndarray],
-                   min_cossim: float = default_conf["min_cossim"]) -> list[np.ndarray]:
-    """`mutual_nn(d0[r], d1)` for every index array r in `rows`, pairs indexing the whole d0.
-
-    One similarity matrix serves all subsets: a row's nearest neighbour in d1 does not depend on
-    the subset, and the mutual check only needs the columns those rows point to (a reduction
-    along rows of a (cols, |r|) product, which is several times faster than an argmax down the
-    columns of the big matrix).
+    The backward check only needs the columns the rows point to: a row-wise reduction of a small
+    (cols, N) product, several times faster than an argmax down the columns of the (N, M) matrix.
     """
     a = torch.as_tensor(d0, dtype=torch.float32)
     b = torch.as_tensor(d1, dtype=torch.float32)
-    empty = np.zeros((0, 2), np.int64)
     if len(a) == 0 or len(b) == 0:
-        return [empty for _ in rows]
+        return np.zeros((0, 2), np.int64)
     best, j = (a @ b.t()).max(dim=1)
-    out = []
-    for r in rows:
-        r = torch.as_tensor(np.asarray(r, np.int64))
-        if len(r) == 0:
-            out.append(empty)
-            continue
-        cols, inv = torch.unique(j[r], return_inverse=True)
-        back = (b[cols] @ a[r].t()).argmax(dim=1)  # best row of r for each column
-        keep = back[inv] == torch.arange(len(r))
-        if min_cossim > -1:
-            keep &= best[r] > min_cossim
-        out.append(torch.stack([r[keep], j[r][keep]], dim=1).numpy().astype(np.int64))
-    return out
+    cols, inv = torch.unique(j, return_inverse=True)
+    back = (b[cols] @ a.t()).argmax(dim=1)  # best row for each column some row points to
+    i = torch.arange(len(a))
+    keep = back[inv] == i
+    if min_cossim > -1:
+        keep &= best > min_cossim
+    return torch.stack([i[keep], j[keep]], dim=1).numpy().astype(np.int64)
 
 
 def _ransac_flag(name: str) -> int:

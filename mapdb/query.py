@@ -49,7 +49,6 @@ default_conf = {
     "scale_tol": 1.6,  # accepted homography scale range when the frame's gsd is known
     "max_aniso": 2.0,  # accepted homography anisotropy (shear) at the frame centre
     "max_rot_deg": 30.0,  # accepted residual rotation (at least half the sweep step + 7.5)
-    "windows": 3,  # when the whole frame fails, verify a windows x windows grid of sub-windows
     "fine": {},  # mapdb.fine conf overrides
     "tile_cache": 64,  # decoded tiles (and their fine features) kept in memory
     "dense_cache": 1024,  # tiles' dense features kept in memory (float16, ~128 KB each)
@@ -72,8 +71,7 @@ class Candidate:
     h: Optional[np.ndarray] = None
     center_px: Optional[tuple[float, float]] = None  # frame centre in tile px
     yaw: Optional[float] = None
-    window: bool = False  # verified on a sub-window of the frame, not the whole frame
-    factor: float = 1.0  # its inlier bar is min_inliers x this (swept yaw, sub-window: more tries)
+    factor: float = 1.0  # its inlier bar is min_inliers x this (a swept yaw: one try among many)
 
     @property
     def evidence(self) -> float:
@@ -265,15 +263,7 @@ class Localizer:
             hyps = prepare.yaw_hypotheses(frame.yaw_deg, c["rotations"], first, tol)
             if frame.yaw_deg is not None and not self._sweep_needed():
                 hyps = hyps[:n_likely]
-            # Pass 1, the whole frame under every hypothesis. Pass 2, only when nothing verified:
-            # sub-windows under the likely hypotheses (they multiply the tries).
-            tries = [(k, yaw, 0) for k, yaw in enumerate(hyps)]
-            likely = hyps if frame.yaw_deg is None else hyps[:n_likely]
-            if c["windows"] > 1:
-                tries += [(k, yaw, c["windows"]) for k, yaw in enumerate(likely)]
-            for k, yaw, windows in tries:
-                if windows and best is not None:
-                    break
+            for k, yaw in enumerate(hyps):
                 with timer("prepare"):
                     prep = prepare.prepare(image, img_gsd, level, self.levels[level], yaw)
                 # With a logged yaw, the prior (corrected by the flight's verified offset) and its
@@ -281,8 +271,8 @@ class Localizer:
                 # false match, so it must be better verified.
                 sweep = frame.yaw_deg is not None and k >= n_likely
                 top_k = min(c["top_k"], c["sweep_top_k"]) if sweep else c["top_k"]
-                for cand in self._try(prep, image, img_gsd, timer, scale_range, windows, top_k):
-                    cand.factor = c["sweep_factor"] if (sweep or cand.window) else 1.0
+                for cand in self._try(prep, image, img_gsd, timer, scale_range, top_k):
+                    cand.factor = c["sweep_factor"] if sweep else 1.0
                     verified.append(cand)
                     if cand.inliers < c["min_inliers"] * cand.factor:
                         continue
@@ -386,10 +376,9 @@ class Localizer:
         return float(2 ** (math.floor(4 * math.log2(max(f, 1.0)) + 1e-9) / 4))
 
     def _try(self, prep, image: np.ndarray, image_gsd: float, timer: Timer,
-             scale_range, windows: int = 0, top_k: Optional[int] = None) -> list[Candidate]:
+             scale_range, top_k: Optional[int] = None) -> list[Candidate]:
         """Retrieve and verify the top-k tiles for one prepared (scaled, rotated) hypothesis;
-        returns the candidates that passed verification. `windows` > 1: verify windows x windows
-        sub-windows of the frame instead of the whole frame."""
+        returns the candidates that passed verification."""
         import torch
 
         from mapdb import coarse, extract, localize, prepare
@@ -454,33 +443,18 @@ class Localizer:
                         cx = (col + 0.5) * stride + (prep.center[0] - ox - dense.shape[1] * stride / 2)
                         half = side * c["region_margin"] / 2 + 2 * stride
                         b_box = (cx - half, cy - half, cx + half, cy + half)
-                        if windows == 0 and self._seen(cand.tile, (cx, cy), verified):
+                        if self._seen(cand.tile, (cx, cy), verified):
                             continue
             with timer("tile"):
                 tall = self.tile_fine(cand.tile, f)
             with timer("fine"):
                 size_b = (int(self.tile_px * f), int(self.tile_px * f))
-                if not windows:
-                    tf = _subset(tall, _in_box(tall["keypoints"], tuple(v * f for v in b_box)))
-                    hit = self._verify(fr, tf, prep_f, f, size_b, scale_range)
-                else:
-                    # Distractors (forest canopy, whose relief defeats one homography; moved
-                    # objects) steal the mutual nearest neighbours of the keypoints that do match:
-                    # verify sub-windows of the frame on their own, searching the whole tile (the
-                    # coarse region came from the whole frame). More tries, more chances of a
-                    # chance fit: a window's fix needs sweep_factor x the inliers (_localize).
-                    rows = [np.flatnonzero(_in_box(fr["keypoints"], win))
-                            for win in _windows(prep_f.image.shape[:2], windows)]
-                    rows = [r for r in rows if len(r) >= 8]
-                    hit = None
-                    for pairs in self._match_rows(fr, tall, rows, prep_f.image.shape[1::-1], size_b):
-                        w_hit = self._verify_pairs(fr, tall, pairs, prep_f, f, scale_range)
-                        if w_hit is not None and (hit is None or w_hit[0] > hit[0]):
-                            hit = w_hit
+                tf = _subset(tall, _in_box(tall["keypoints"], tuple(v * f for v in b_box)))
+                hit = self._verify(fr, tf, prep_f, f, size_b, scale_range)
             if hit is None:
                 continue
             n_in, h, center = hit
-            cand.inliers, cand.h, cand.window = n_in, h, bool(windows)
+            cand.inliers, cand.h = n_in, h
             cand.center_px = (float(center[0]), float(center[1]))
             cand.yaw = localize.estimated_yaw(prep.yaw_deg, h, prep_f.center)
             cand.score = n_in + cand.retrieval  # inliers dominate; retrieval breaks ties
@@ -499,29 +473,12 @@ class Localizer:
     def _verify(self, fr: dict, tf: dict, prep_f, f: float, size_b, scale_range):
         """Match frame keypoints `fr` to tile keypoints `tf` (both at the fine scale f) and check
         the homography: (inliers, H, frame centre in tile px), or None."""
-        if len(tf["keypoints"]) < 4:
-            return None
-        pairs = self._match(fr, tf, prep_f.image.shape[1::-1], size_b)
-        return self._verify_pairs(fr, tf, pairs, prep_f, f, scale_range)
-
-    def _match_rows(self, fr: dict, tf: dict, rows: list, size_a, size_b) -> list:
-        """Pairs for each subset `rows` of the frame keypoints (indices into fr)."""
-        from mapdb import fine
-
-        if self.conf["matcher"] == "xfeat":  # one similarity matrix for all subsets
-            return fine.mutual_nn_rows(fr["descriptors"], tf["descriptors"], rows,
-                                       self.conf["fine"].get("min_cossim",
-                                                             fine.default_conf["min_cossim"]))
-        out = []
-        for r in rows:
-            pairs = self._match(_subset(fr, r), tf, size_a, size_b)
-            out.append(np.c_[r[pairs[:, 0]], pairs[:, 1]] if len(pairs) else pairs)
-        return out
-
-    def _verify_pairs(self, fr: dict, tf: dict, pairs: np.ndarray, prep_f, f: float, scale_range):
         from mapdb import fine, localize
 
         c = self.conf
+        if len(tf["keypoints"]) < 4:
+            return None
+        pairs = self._match(fr, tf, prep_f.image.shape[1::-1], size_b)
         if len(pairs) < 4:
             return None
         k0 = fr["keypoints"][pairs[:, 0]]
@@ -534,21 +491,6 @@ class Localizer:
         if not (0 <= center[0] <= self.tile_px and 0 <= center[1] <= self.tile_px):
             return None  # the frame centre must land on the verified tile
         return int(inl.sum()), h, center
-
-
-def _windows(hw: tuple[int, int], grid: int) -> list[tuple[float, float, float, float]]:
-    """Overlapping sub-windows of an image (x0, y0, x1, y1): a grid x grid lattice of windows
-    2/grid of the side, half-overlapping. None for grid < 2."""
-    if grid < 2:
-        return []
-    h, w = hw
-    sx, sy = w / grid, h / grid
-    out = []
-    for gy in range(grid):
-        for gx in range(grid):
-            out.append((max(0.0, (gx - 0.5) * sx), max(0.0, (gy - 0.5) * sy),
-                        min(float(w), (gx + 1.5) * sx), min(float(h), (gy + 1.5) * sy)))
-    return out
 
 
 def _crop_mask(mask: np.ndarray, offset: tuple[int, int], size: int) -> np.ndarray:

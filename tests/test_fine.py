@@ -88,23 +88,19 @@ def test_mutual_nn():
     assert fine.mutual_nn(d0[:0], d1).shape == (0, 2)
 
 
-def test_mutual_nn_rows_equals_mutual_nn_on_each_subset():
+def test_mutual_nn_equals_the_full_matrix_definition():
     rng = np.random.default_rng(4)
     d0 = rng.normal(size=(300, 64)).astype(np.float32)
     d0 /= np.linalg.norm(d0, axis=1, keepdims=True)
     d1 = np.concatenate([d0[rng.permutation(300)[:200]], rng.normal(size=(100, 64))]).astype(np.float32)
     d1 += rng.normal(scale=0.3, size=d1.shape).astype(np.float32)
     d1 /= np.linalg.norm(d1, axis=1, keepdims=True)
-    rows = [np.arange(300), np.arange(0, 300, 3), rng.choice(300, 40, replace=False), np.arange(0)]
-    got = fine.mutual_nn_rows(d0, d1, rows)
-    for r, pairs in zip(rows, got):
-        ref = fine.mutual_nn(d0[r], d1)
-        want = np.c_[r[ref[:, 0]], ref[:, 1]] if len(ref) else ref
-        assert np.array_equal(np.sort(pairs, axis=0), np.sort(want, axis=0))
-    # a subset has fewer competitors: its mutual pairs include the whole set's pairs within it
-    whole = {tuple(p) for p in got[0]}
-    sub = set(map(tuple, got[1]))
-    assert {p for p in whole if p[0] % 3 == 0} <= sub
+    sim = d0 @ d1.T
+    j = sim.argmax(1)
+    i = np.arange(len(d0))
+    want = np.c_[i, j][(sim.argmax(0)[j] == i) & (sim.max(1) > 0)]
+    got = fine.mutual_nn(d0, d1)
+    assert len(want) > 100 and np.array_equal(got, want)
 
 
 @pytest.mark.parametrize("size", [3, 5])

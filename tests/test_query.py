@@ -251,18 +251,6 @@ def test_a_yaw_offset_verified_once_is_tried_first(scene, tmp_path):
     assert never.localize(frames[0]).status in ("no_match", "ambiguous")
 
 
-def test_sub_windows_tile_the_frame_with_half_overlap():
-    from mapdb.query import _windows
-
-    assert _windows((300, 450), 1) == [] and _windows((300, 450), 0) == []
-    wins = _windows((300, 450), 3)
-    assert len(wins) == 9
-    assert wins[0] == pytest.approx((0.0, 0.0, 225.0, 150.0))  # clipped at the frame's corner
-    assert wins[4] == pytest.approx((75.0, 50.0, 375.0, 250.0))  # centre: 2/3 of each side
-    assert wins[8] == pytest.approx((225.0, 150.0, 450.0, 300.0))
-    assert all(0 <= x0 < x1 <= 450 and 0 <= y0 < y1 <= 300 for x0, y0, x1, y1 in wins)
-
-
 # -- variants ------------------------------------------------------------------------------------
 
 
