@@ -56,7 +56,7 @@ default_conf = {
     "retrieval_only": False,  # ablation: report the retrieved tile's centre, no matching
     "fine_min_px": 320,  # upsample regions A/B until the frame's short side has this many px
     "fine_max_up": 4.0,  # ... by at most this factor
-    "fine_max_kp": 8192,  # keypoints of an upsampled tile (top_k x f^2, capped)
+    "fine_tile_max_kp": 8192,  # keypoints of an upsampled tile (top_k x f^2, capped)
     "weights": None,  # backbone weights file for presets the user supplies
     "decode_max_side": None,  # decode photos at most this big (None: what the pack level needs)
 }
@@ -237,7 +237,8 @@ class Localizer:
         with timer("load"):
             max_side = c["decode_max_side"]
             if max_side is None and frame_gsd is not None and frame.width:
-                # decode just big enough for the pack level: 4000 px photos decode 8x faster
+                # decode just big enough for the finest fine-matching scale (fine_max_up x the
+                # pack level): a 4000 px photo then decodes at a reduced DCT scale, 2-4x faster
                 max_side = int(c["fine_max_up"] * max(frame.width, frame.height or 0) * frame_gsd
                                / self.levels[level])
             image = flightlog.load_image(frame, max_side=max_side)
@@ -338,7 +339,7 @@ class Localizer:
         from mapdb import fine
 
         top_k = self.conf["fine"].get("top_k", fine.default_conf["top_k"])
-        return int(min(self.conf["fine_max_kp"], top_k * f * f))
+        return int(min(self.conf["fine_tile_max_kp"], top_k * f * f))
 
     def _features(self, image: np.ndarray, region=None) -> dict:
         from mapdb import fine, sift

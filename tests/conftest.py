@@ -106,3 +106,23 @@ def one_error_line(result) -> str:
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("Error: "), result.stderr
     return lines[0]
+
+
+def fill_disk_at(monkeypatch, n: int):
+    """PackWriter.append raises ENOSPC on its n-th call (1-based), as a full disk would; the calls
+    before it write for real. Returns the real append (to set back once space is "freed")."""
+    import errno
+
+    from mapdb.pack import PackWriter
+
+    orig = PackWriter.append
+    calls = [0]
+
+    def append(self, batch):
+        calls[0] += 1
+        if calls[0] == n:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        orig(self, batch)
+
+    monkeypatch.setattr(PackWriter, "append", append)
+    return orig

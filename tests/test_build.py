@@ -6,7 +6,6 @@ are refused, and every real GeoTIFF of ../shared/data/geotiffs builds a pack tha
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import json
 import logging
@@ -20,7 +19,7 @@ import numpy as np
 import pytest
 import rasterio
 from affine import Affine
-from conftest import texture
+from conftest import fill_disk_at, texture
 from rasterio.transform import from_origin
 
 from mapdb import index as faiss_index
@@ -260,23 +259,14 @@ def test_resume_after_sigkill_equals_an_uninterrupted_build(mosaic, reference, t
 
 def test_full_disk_keeps_the_partial_and_rerun_resumes(mosaic, reference, tmp_path, monkeypatch):
     out = tmp_path / "full.h5"
-    orig = PackWriter.append
-    calls = [0]
-
-    def filling(self, batch):
-        calls[0] += 1
-        if calls[0] == 4:
-            raise OSError(errno.ENOSPC, "No space left on device")
-        orig(self, batch)
-
-    monkeypatch.setattr(PackWriter, "append", filling)
+    real_append = fill_disk_at(monkeypatch, 4)
     with pytest.raises(NoSpaceError, match="no space left") as exc:
         build([mosaic], out, **ARGS)
     assert str(partial_path(out)) in str(exc.value) and "resume" in str(exc.value)
     assert not out.exists()
     with h5py.File(partial_path(out), "r") as f:
         assert int(f.attrs["committed"]) == 6
-    monkeypatch.setattr(PackWriter, "append", orig)
+    monkeypatch.setattr(PackWriter, "append", real_append)  # space freed
     build([mosaic], out, **ARGS)
     assert pack_content(out) == pack_content(reference)
 

@@ -5,7 +5,6 @@ clean line with exit status 1."""
 
 from __future__ import annotations
 
-import errno
 import json
 import logging
 import shutil
@@ -20,8 +19,8 @@ import pytest
 
 from mapdb.build import partial_path
 from conftest import cli_run as run
-from conftest import one_error_line
-from mapdb.pack import Pack, PackWriter
+from conftest import fill_disk_at, one_error_line
+from mapdb.pack import Pack
 from mapdb.weights import REGISTRY
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -293,16 +292,7 @@ def test_error_pack_directory_missing(mosaic, tmp_path):
 
 
 def test_error_no_space_left(mosaic, tmp_path, monkeypatch):
-    orig = PackWriter.append
-    calls = [0]
-
-    def full_disk(self, batch):
-        calls[0] += 1
-        if calls[0] == 2:
-            raise OSError(errno.ENOSPC, "No space left on device")
-        orig(self, batch)
-
-    monkeypatch.setattr(PackWriter, "append", full_disk)
+    fill_disk_at(monkeypatch, 2)
     pack = tmp_path / "p.h5"
     result = run("-qq", "build", mosaic, "-o", pack, "--tile-px", 128, "--batch-size", 2)
     line = one_error_line(result)

@@ -47,7 +47,7 @@ QUICK_FRAMES = 4
 # name -> (short alias for --methods, query conf overrides)
 METHODS: dict[str, tuple[str, dict]] = {
     "retrieval-only": ("retrieval", {"retrieval_only": True}),  # the retrieved tile's centre
-    "SIFT + RANSAC": ("sift", {"matcher": "sift", "coarse": "none", "windows": 0}),  # classical
+    "SIFT + RANSAC": ("sift", {"matcher": "sift", "coarse": "none"}),
     "mapdb w/o SASCM": ("no-sascm", {"coarse": "none"}),
     "mapdb full (top-1)": ("top1", {"top_k": 1}),
     "mapdb full (top-k)": ("topk", {}),  # default top_k, candidates re-ranked by verification

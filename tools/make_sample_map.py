@@ -1434,6 +1434,15 @@ def _render_water(scene: Scene, season: str, img: np.ndarray) -> None:
     img[water] = col[water] * (1 + 0.04 * st[water])[:, None]
 
 
+def _rect_uv(x0: int, y0: int, x1: int, y1: int, cx: float, cy: float, angle: float):
+    """Pixel centres of the window [y0:y1, x0:x1] in the frame of a rectangle centred at (cx, cy)
+    and rotated by `angle`: (u along its length, v across it)."""
+    yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32) + 0.5
+    u = (xx - cx) * math.cos(angle) + (yy - cy) * math.sin(angle)
+    v = -(xx - cx) * math.sin(angle) + (yy - cy) * math.cos(angle)
+    return u, v
+
+
 def _render_buildings(scene: Scene, season: str, img: np.ndarray, height: np.ndarray) -> None:
     size = img.shape[0]
     st = scene.canvas.st
@@ -1443,9 +1452,7 @@ def _render_buildings(scene: Scene, season: str, img: np.ndarray, height: np.nda
         x1, y1 = np.ceil(poly.max(axis=0)).astype(int).clip(0, size)
         if x1 <= x0 or y1 <= y0:
             continue
-        yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32) + 0.5
-        u = (xx - b.cx) * math.cos(b.angle) + (yy - b.cy) * math.sin(b.angle)
-        v = -(xx - b.cx) * math.sin(b.angle) + (yy - b.cy) * math.cos(b.angle)
+        u, v = _rect_uv(x0, y0, x1, y1, b.cx, b.cy, b.angle)
         hl, hw = b.length / 2, b.width / 2
         inside = (np.abs(u) <= hl) & (np.abs(v) <= hw)
         reg, hreg = img[y0:y1, x0:x1], height[y0:y1, x0:x1]
@@ -1509,9 +1516,7 @@ def _render_cars(scene: Scene, season: str, img: np.ndarray, height: np.ndarray)
         x1, y1 = min(size, int(c.x) + r + 1), min(size, int(c.y) + r + 1)
         if x1 <= x0 or y1 <= y0:
             continue
-        yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32) + 0.5
-        u = (xx - c.x) * math.cos(c.angle) + (yy - c.y) * math.sin(c.angle)
-        v = -(xx - c.x) * math.sin(c.angle) + (yy - c.y) * math.cos(c.angle)
+        u, v = _rect_uv(x0, y0, x1, y1, c.x, c.y, c.angle)
         hl, hw = c.length / 2, c.width / 2
         body = (np.abs(u) <= hl) & (np.abs(v) <= hw)
         col = np.broadcast_to(np.asarray(c.colour, np.float32), u.shape + (3,)).copy()
