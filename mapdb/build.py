@@ -9,7 +9,6 @@ thread so the backbone is rarely idle.
 from __future__ import annotations
 
 import contextlib
-import errno
 import hashlib
 import io
 import json
@@ -26,7 +25,8 @@ from typing import Iterator, Optional, Sequence
 import numpy as np
 
 from mapdb import __version__
-from mapdb.errors import NoSpaceError, PackError, PackExistsError
+from mapdb.errors import PackError, PackExistsError
+from mapdb.outputs import check_outputs, write_error
 from mapdb.types import Tile
 
 logger = logging.getLogger(__name__)
@@ -36,17 +36,6 @@ JPEG_QUALITY = 90  # tile imagery; fine matching at 0.5 m/px is insensitive abov
 
 def partial_path(pack: Path) -> Path:
     return pack.with_name(pack.name + ".partial")
-
-
-def check_output(pack: Path, overwrite: bool) -> None:
-    """Refuse to clobber, and fail early on a directory that is missing or not writable."""
-    parent = pack.parent if str(pack.parent) else Path(".")
-    if not parent.is_dir():
-        raise PackError(f"{pack}: directory {parent} does not exist; create it or choose another -o path")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise PackError(f"{pack}: directory {parent} is not writable; choose another -o path")
-    if pack.exists() and not overwrite:
-        raise PackExistsError(f"{pack} exists; pass --overwrite to replace it")
 
 
 def encode_jpeg(array: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
@@ -128,7 +117,8 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
 
     pack = Path(pack)
     inputs = [Path(p) for p in inputs]
-    check_output(pack, overwrite)
+    check_outputs({"-o": pack}, inputs, overwrite=overwrite, error=PackError,
+                  exists_error=PackExistsError)
     if not 0 <= overlap < 1:
         raise PackError(f"--overlap must be in [0, 1), got {overlap}")
     if tile_px < 64 or tile_px % 32:
@@ -177,7 +167,7 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
                                  dense_shape=(dense_cells, dense_cells, minfo["dense_dim"]),
                                  fingerprint=fp)
     except OSError as exc:
-        raise _os_error(exc, part) from None
+        raise write_error(exc, part) from None
     start = writer.last_candidate + 1
     if writer.committed:
         logger.warning("resuming %s: %d tiles already built", part, writer.committed)
@@ -216,7 +206,7 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
                 kept_this_run += len(batch)
     except OSError as exc:
         writer.close()
-        raise _os_error(exc, part) from None
+        raise write_error(exc, part) from None
     except BaseException:
         writer.close()
         raise
@@ -238,7 +228,7 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
         writer.finalize(update, faiss_index.serialize(idx), faiss_index.index_kind(idx))
     except OSError as exc:
         writer.close()
-        raise _os_error(exc, part) from None
+        raise write_error(exc, part) from None
     os.replace(part, pack)
     logger.info("wrote %s: %d tiles (%d skipped below %.0f%% valid)", pack, n, len(specs) - n,
                 100 * min_valid)
@@ -265,15 +255,6 @@ def _write_batch(writer, model, batch: list[tuple[int, Tile]], crs, device: str,
         "jpeg": [encode_jpeg(tl.array, quality) for tl in tiles],
         "mask": np.stack([tl.mask for tl in tiles]),
     })
-
-
-def _os_error(exc: OSError, path: Path) -> PackError:
-    if isinstance(exc, PackError):
-        return exc
-    if exc.errno == errno.ENOSPC or "No space left" in str(exc):
-        return NoSpaceError(f"no space left on device writing {path}; free space and run the same "
-                            f"command again to resume")
-    return PackError(f"cannot write {path}: {exc}")
 
 
 class _NoBar:

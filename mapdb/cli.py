@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -30,19 +31,31 @@ def configure_logging(verbosity: int) -> None:
     root.setLevel(level)
 
 
-def clean_errors(fn):
-    """Turn library errors into one clean line and a non-zero exit."""
+RESUME_HINT = "the partial output is kept; run the same command again to resume"
+
+
+def _sigterm(signum, frame):  # a service manager's stop is an interruption like Ctrl-C
+    raise KeyboardInterrupt
+
+
+def clean_errors(fn=None, *, interrupted: str = RESUME_HINT):
+    """Turn library errors into one clean line and a non-zero exit; Ctrl-C and SIGTERM into
+    exit 130 with `interrupted` (what was kept and how to go on)."""
+    if fn is None:
+        return functools.partial(clean_errors, interrupted=interrupted)
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        previous = signal.signal(signal.SIGTERM, _sigterm)
         try:
             return fn(*args, **kwargs)
         except MapdbError as exc:
             raise click.ClickException(str(exc)) from None
         except KeyboardInterrupt:
-            click.echo("interrupted: the partial output is kept; run the same command again to resume",
-                       err=True)
+            click.echo(f"interrupted: {interrupted}", err=True)
             sys.exit(130)
+        finally:
+            signal.signal(signal.SIGTERM, previous)
 
     return wrapper
 
@@ -125,17 +138,38 @@ def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, we
     click.echo(format_info(info(out)))
 
 
+def _conf_option(text: str | None) -> dict:
+    """--conf: a JSON object, or the path of a JSON file holding one."""
+    if text is None:
+        return {}
+    p = Path(text)
+    try:
+        raw = p.read_text(encoding="utf-8") if not text.lstrip().startswith("{") else text
+        data = json.loads(raw)
+    except (OSError, ValueError) as exc:
+        raise click.BadParameter(f"{text!r}: not a JSON object or a readable JSON file ({exc})",
+                                 param_hint="--conf") from None
+    if not isinstance(data, dict):
+        raise click.BadParameter(f"{text!r}: give a JSON object of query conf keys",
+                                 param_hint="--conf")
+    return data
+
+
 @main.command()
 @click.argument("pack", type=click.Path(path_type=Path))
 @click.argument("flight", type=click.Path(path_type=Path))
 @click.option("-o", "--output", "fixes", required=True, type=click.Path(path_type=Path),
-              help="fixes.csv to write.")
+              help="fixes.csv to write (as the flight goes).")
 @click.option("--geojson", type=click.Path(path_type=Path), default=None, help="Also write a GeoJSON track.")
 @click.option("--kml", type=click.Path(path_type=Path), default=None, help="Also write a KML track.")
-@click.option("--top-k", type=int, default=None, help="Candidates verified per frame (1 = the paper).")
-@click.option("--gsd", type=float, default=None, help="Frame ground resolution override, m/px.")
-@click.option("--min-inliers", type=int, default=None, help="Inliers needed for an ok fix.")
-@click.option("--rotations", type=int, default=None, help="Rotations swept when the yaw is unknown.")
+@click.option("--top-k", type=click.IntRange(min=1), default=None,
+              help="Candidates verified per frame (1 = the paper).")
+@click.option("--gsd", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Frame ground resolution override, m/px.")
+@click.option("--min-inliers", type=click.IntRange(min=4), default=None,
+              help="Inliers needed for an ok fix.")
+@click.option("--rotations", type=click.IntRange(1, 72), default=None,
+              help="Rotations swept when the yaw is unknown.")
 @click.option("--sweep", type=click.Choice(["auto", "always", "never"]), default=None,
               help="With a logged yaw, sweep rotations beyond it and its opposite: auto = until a "
               "fix has verified the log's offset (default).")
@@ -145,28 +179,36 @@ def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, we
               help="Trained SASCM 4D-conv head weights (default: training-free SoftMNN).")
 @click.option("--weights", type=click.Path(path_type=Path), default=None,
               help="Backbone weights file, for packs built with user-supplied weights (DINOv2).")
+@click.option("--conf", "conf_text", default=None,
+              help="More query settings as a JSON object or JSON file (see mapdb/query/conf.py); "
+              "unknown keys are refused.")
+@click.option("--resume", is_flag=True, help="Keep the rows already in the -o fixes.csv and "
+              "localize only the frames after them.")
 @click.option("--profile", is_flag=True, help="Per-stage milliseconds in fixes.csv and a summary.")
 @threads_opt
 @device_opt
 @overwrite_opt
-@clean_errors
-def query(pack, flight, fixes, geojson, kml, top_k, gsd, min_inliers, rotations, sweep, coarse, head,
-          weights, profile, threads, device, overwrite):
+@clean_errors(interrupted="every fix made so far is in the -o fixes.csv; run the same command "
+              "with --resume to continue")
+def query(pack, flight, fixes, geojson, kml, top_k, gsd, min_inliers, rotations, sweep, coarse,
+          head, weights, conf_text, resume, profile, threads, device, overwrite):
     """Localize every frame of FLIGHT (a folder of photos or a flight CSV) against PACK.
 
     \b
     Examples:
       $ mapdb query area.h5 photos/ -o fixes.csv --geojson track.geojson
       $ mapdb query area.h5 flight.csv -o fixes.csv --top-k 1 --profile
+      $ mapdb query area.h5 flight.csv -o fixes.csv --resume   # after Ctrl-C
     """
-    from mapdb.query import format_summary
+    from mapdb.query import QueryConf, format_summary
     from mapdb.query import query as run_query
 
-    conf = {k: v for k, v in dict(top_k=top_k, gsd=gsd, min_inliers=min_inliers, rotations=rotations,
-                                  sweep=sweep, coarse=coarse, head=head, weights=weights).items()
-            if v is not None}
+    options = {k: v for k, v in dict(top_k=top_k, gsd=gsd, min_inliers=min_inliers,
+                                      rotations=rotations, sweep=sweep, coarse=coarse, head=head,
+                                      weights=weights).items() if v is not None}
+    conf = QueryConf.from_dict({**_conf_option(conf_text), **options})
     result = run_query(pack, flight, fixes, geojson=geojson, kml=kml, conf=conf, profile=profile,
-                       threads=threads, device=device, overwrite=overwrite)
+                       threads=threads, device=device, overwrite=overwrite, resume=resume)
     click.echo(format_summary(result, profile=profile))
 
 

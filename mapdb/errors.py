@@ -38,3 +38,12 @@ class FlightError(InputError):
 
 class NoSpaceError(PackError):
     """The disk filled up while writing."""
+
+
+class FrameError(MapdbError):
+    """One frame cannot be localized; carries its per-frame `Status`. Never stops a flight: the
+    query turns it into that frame's row."""
+
+    def __init__(self, status, message: str) -> None:
+        super().__init__(message)
+        self.status = status

@@ -12,35 +12,22 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import Optional, Sequence, Tuple, Union
+from dataclasses import dataclass
+from typing import Any, Mapping, Optional, Sequence, Tuple, Union
 
 import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from mapdb.config import Conf, option
 from mapdb.errors import InputError
+from mapdb.localize import project
 
 logger = logging.getLogger(__name__)
 
 PxBox = Tuple[float, float, float, float]  # (x0, y0, x1, y1) pixels, x1/y1 exclusive
 Image = Union[np.ndarray, torch.Tensor]
-
-default_conf = {
-    "threshold": 0.01,  # sigma on K*R (heatmap x reliability); 0.05 left too few on real data
-    "top_k": 2048,  # keypoints kept per image, best K*R first
-    "nms_px": 5,  # max-pool window of the non-maximum suppression, pixels (odd)
-    "detect_on": "kr",  # 'kr': NMS + sigma on K*R (paper); 'k': on K, ranked by K*R (official)
-    "border_px": 4,  # drop keypoints this close to a padded or cropped edge
-    "min_cossim": 0.0,  # mutual-NN pairs need a descriptor cosine above this (-1: no check)
-    "ransac": "usac_magsac",  # usac_magsac | usac_accurate | usac_default | ransac | lmeds
-    "ransac_px": 4.0,  # inlier reprojection threshold, pixels of image 1
-    "refine_px": 3.0,  # least-squares refits on matches within this many px (0: off)
-    "confidence": 0.999,
-    "max_iters": 10000,
-    "max_scale": 8.0,  # reject homographies scaling areas by more than this (or 1/this)
-    "max_cond": 1e7,  # reject numerically degenerate homographies (condition number)
-}
 
 _RANSAC = {
     "usac_magsac": "USAC_MAGSAC",
@@ -51,13 +38,40 @@ _RANSAC = {
 }
 
 
-def _conf(conf: Optional[dict]) -> dict:
-    conf = {**default_conf, **(conf or {})}
-    unknown = sorted(set(conf) - set(default_conf))
-    if unknown:
-        raise InputError(f"unknown fine-matching option(s) {unknown}; "
-                         f"known: {sorted(default_conf)}")
-    return conf
+@dataclass(frozen=True)
+class FineConf(Conf):
+    """Fine matching options (frozen, validated once: `FineConf.from_dict`)."""
+
+    _name = "fine conf"
+    threshold: float = option(0.01, "sigma on K*R (heatmap x reliability); 0.05 left too few on "
+                              "real data", min=0)
+    top_k: int = option(2048, "keypoints kept per image, best K*R first", min=1)
+    nms_px: int = option(5, "max-pool window of the non-maximum suppression, pixels (odd)", min=1)
+    detect_on: str = option("kr", "'kr': NMS + sigma on K*R (paper); 'k': on K, ranked by K*R "
+                            "(official XFeat)", choices=("kr", "k"))
+    border_px: int = option(4, "drop keypoints this close to a padded or cropped edge", min=0)
+    min_cossim: float = option(0.0, "mutual-NN pairs need a descriptor cosine above this (-1: no "
+                               "check)", min=-1, max=1)
+    ransac: str = option("usac_magsac", "robust homography estimator", choices=tuple(_RANSAC))
+    ransac_px: float = option(4.0, "inlier reprojection threshold, pixels of image 1", min=0,
+                              min_open=True)
+    refine_px: float = option(3.0, "least-squares refits on matches within this many px (0: off)",
+                              min=0)
+    confidence: float = option(0.999, "RANSAC confidence", min=0, max=1, min_open=True,
+                               max_open=True)
+    max_iters: int = option(10000, "RANSAC iterations", min=1)
+    max_scale: float = option(8.0, "reject homographies scaling areas by more than this (or "
+                              "1/this)", min=1)
+    max_cond: float = option(1e7, "reject numerically degenerate homographies (condition "
+                             "number)", min=1)
+
+
+DEFAULT = FineConf()
+ConfLike = Union[FineConf, Mapping[str, Any], None]
+
+
+def _conf(conf: ConfLike) -> FineConf:
+    return FineConf.coerce(conf)
 
 
 def _empty() -> dict:
@@ -96,7 +110,7 @@ def _clip_box(box: Optional[Sequence[float]], w: int, h: int) -> Tuple[int, int,
 
 @torch.no_grad()
 def detect_from_outputs(feats: torch.Tensor, kpt_logits: torch.Tensor, reliability: torch.Tensor,
-                        image_hw: Tuple[int, int], conf: Optional[dict] = None,
+                        image_hw: Tuple[int, int], conf: ConfLike = None,
                         region: Optional[PxBox] = None) -> dict:
     """Keypoints from one XFeat forward pass of a (padded) image.
 
@@ -116,22 +130,20 @@ def detect_from_outputs(feats: torch.Tensor, kpt_logits: torch.Tensor, reliabili
     k = keypoint_heatmap(kpt_logits.float())
     r = F.interpolate(reliability.float(), size=(hp, wp), mode="bilinear", align_corners=False)
     score = (k * r)[0, 0]
-    if conf["detect_on"] not in ("kr", "k"):
-        raise InputError(f"detect_on must be 'kr' or 'k', got {conf['detect_on']!r}")
-    det = score if conf["detect_on"] == "kr" else k[0, 0]
-    nms = int(conf["nms_px"])
+    det = score if conf.detect_on == "kr" else k[0, 0]
+    nms = int(conf.nms_px)
     peak = _max_filter(det, nms)
-    keep = (det == peak) & (det > float(conf["threshold"]))
+    keep = (det == peak) & (det > float(conf.threshold))
     # valid window: region, inside the image, away from its edges (padding or crop artefacts)
     x0, y0, x1, y1 = _clip_box(region, w, h)
-    b = int(conf["border_px"])
+    b = int(conf.border_px)
     mask = torch.zeros_like(keep)
     mask[max(y0, b):max(0, min(y1, h - b)), max(x0, b):max(0, min(x1, w - b))] = True
     ys, xs = torch.nonzero(keep & mask, as_tuple=True)
     if len(xs) == 0:
         return _empty()
     s = score[ys, xs]
-    order = torch.argsort(s, descending=True)[: int(conf["top_k"])]
+    order = torch.argsort(s, descending=True)[: int(conf.top_k)]
     xy = torch.stack([xs[order], ys[order]], dim=1).to(torch.float32)
     desc = _interpolate(F.normalize(feats.float(), dim=1), xy, (hp, wp), "bicubic")
     desc = F.normalize(desc, dim=1)
@@ -187,7 +199,7 @@ def _model_device(model: torch.nn.Module) -> torch.device:
 
 
 @torch.no_grad()
-def detect(model: torch.nn.Module, image: Image, conf: Optional[dict] = None,
+def detect(model: torch.nn.Module, image: Image, conf: ConfLike = None,
            region: Optional[PxBox] = None) -> dict:
     """XFeat keypoints of `image`, restricted to `region` (x0, y0, x1, y1) px when given.
 
@@ -214,7 +226,7 @@ def detect(model: torch.nn.Module, image: Image, conf: Optional[dict] = None,
 
 
 def mutual_nn(d0: Union[np.ndarray, torch.Tensor], d1: Union[np.ndarray, torch.Tensor],
-              min_cossim: float = default_conf["min_cossim"]) -> np.ndarray:
+              min_cossim: float = DEFAULT.min_cossim) -> np.ndarray:
     """Mutual nearest neighbours of L2-normalised descriptors (N, D), (M, D) -> (K, 2) int64
     index pairs (i in d0, j in d1) with cosine > min_cossim (min_cossim <= -1: no check).
 
@@ -245,8 +257,8 @@ def _ransac_flag(name: str) -> int:
     return flag
 
 
-def homography_ok(H: Optional[np.ndarray], max_scale: float = default_conf["max_scale"],
-                  max_cond: float = default_conf["max_cond"]) -> bool:
+def homography_ok(H: Optional[np.ndarray], max_scale: float = DEFAULT.max_scale,
+                  max_cond: float = DEFAULT.max_cond) -> bool:
     """A usable homography: finite, orientation-preserving, area scale within [1/s, s], well
     conditioned (normalised so H[2,2] = 1)."""
     if H is None or H.shape != (3, 3) or not np.isfinite(H).all() or abs(H[2, 2]) < 1e-12:
@@ -259,7 +271,7 @@ def homography_ok(H: Optional[np.ndarray], max_scale: float = default_conf["max_
 
 
 def estimate_homography(kp0: np.ndarray, kp1: np.ndarray,
-                        conf: Optional[dict] = None) -> Tuple[Optional[np.ndarray], np.ndarray]:
+                        conf: ConfLike = None) -> Tuple[Optional[np.ndarray], np.ndarray]:
     """Robust homography kp0 -> kp1 ((K, 2) px each); (None, all-False mask) when fewer than 4
     matches, estimation fails or the result is degenerate (see `homography_ok`)."""
     conf = _conf(conf)
@@ -268,23 +280,23 @@ def estimate_homography(kp0: np.ndarray, kp1: np.ndarray,
     none = np.zeros(len(kp0), bool)
     if len(kp0) < 4 or len(kp0) != len(kp1):
         return None, none
-    H, mask = cv2.findHomography(kp0, kp1, _ransac_flag(conf["ransac"]),
-                                 ransacReprojThreshold=float(conf["ransac_px"]),
-                                 maxIters=int(conf["max_iters"]),
-                                 confidence=float(conf["confidence"]))
-    if H is None or mask is None or not homography_ok(H, conf["max_scale"], conf["max_cond"]):
+    H, mask = cv2.findHomography(kp0, kp1, _ransac_flag(conf.ransac),
+                                 ransacReprojThreshold=float(conf.ransac_px),
+                                 maxIters=int(conf.max_iters),
+                                 confidence=float(conf.confidence))
+    if H is None or mask is None or not homography_ok(H, conf.max_scale, conf.max_cond):
         return None, none
     H = H / H[2, 2]
-    if conf["refine_px"] > 0:
-        H = _refine(H, kp0, kp1, float(conf["refine_px"]), conf)
-        mask = np.linalg.norm(project(H, kp0) - kp1, axis=1) <= float(conf["ransac_px"])
+    if conf.refine_px > 0:
+        H = _refine(H, kp0, kp1, float(conf.refine_px), conf)
+        mask = np.linalg.norm(project(H, kp0) - kp1, axis=1) <= float(conf.ransac_px)
     mask = mask.reshape(-1).astype(bool)
     if mask.sum() < 4:
         return None, none
     return H, mask
 
 
-def _refine(H: np.ndarray, kp0: np.ndarray, kp1: np.ndarray, px: float, conf: dict,
+def _refine(H: np.ndarray, kp0: np.ndarray, kp1: np.ndarray, px: float, conf: FineConf,
             iters: int = 3) -> np.ndarray:
     """Least-squares refits on the matches within `px` of the current H. MAGSAC's own inlier set
     runs wide (matches several px off at ransac_px=4); this measurably sharpened the centre
@@ -294,21 +306,13 @@ def _refine(H: np.ndarray, kp0: np.ndarray, kp1: np.ndarray, px: float, conf: di
         if inl.sum() < 8:
             break
         new, _ = cv2.findHomography(kp0[inl], kp1[inl], 0)
-        if new is None or not homography_ok(new, conf["max_scale"], conf["max_cond"]):
+        if new is None or not homography_ok(new, conf.max_scale, conf.max_cond):
             break
         H = new / new[2, 2]
     return H
 
 
-def project(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Apply homography H to points (N, 2) (or one point (2,)) -> same shape, float64."""
-    xy = np.asarray(xy, np.float64)
-    pts = xy.reshape(-1, 2)
-    p = np.concatenate([pts, np.ones((len(pts), 1))], axis=1) @ np.asarray(H, np.float64).T
-    return (p[:, :2] / p[:, 2:3]).reshape(xy.shape)
-
-
-def match_pair(model: torch.nn.Module, img0: Image, img1: Image, conf: Optional[dict] = None,
+def match_pair(model: torch.nn.Module, img0: Image, img1: Image, conf: ConfLike = None,
                region0: Optional[PxBox] = None, region1: Optional[PxBox] = None) -> dict:
     """Detect in region0 of img0 and region1 of img1, mutual-NN match, robust homography.
 
@@ -319,7 +323,7 @@ def match_pair(model: torch.nn.Module, img0: Image, img1: Image, conf: Optional[
     conf = _conf(conf)
     f0 = detect(model, img0, conf, region0)
     f1 = detect(model, img1, conf, region1)
-    idx = mutual_nn(f0["descriptors"], f1["descriptors"], conf["min_cossim"])
+    idx = mutual_nn(f0["descriptors"], f1["descriptors"], conf.min_cossim)
     mk0, mk1 = f0["keypoints"][idx[:, 0]], f1["keypoints"][idx[:, 1]]
     H, mask = estimate_homography(mk0, mk1, conf)
     logger.debug("fine: %d/%d keypoints, %d mutual, %d inliers", len(f0["keypoints"]),

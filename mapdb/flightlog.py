@@ -2,11 +2,11 @@
 
 A flight is a list of `Frame` records in flight order. Whole-flight problems (no such path, no
 photos, a CSV without an `image` column) raise `FlightError`; a bad single frame never stops the
-run: its `Frame.error` holds `"<status>: <message>"` with status one of
+run: its `Frame.status` says what is wrong and `Frame.error` why:
 
-- `unreadable`: the image cannot be opened or is truncated,
-- `missing`: a CSV row names an image file that does not exist,
-- `bad_row`: a CSV cell that should be a number does not parse or is out of range.
+- `Status.UNREADABLE`: the image cannot be opened or is truncated,
+- `Status.MISSING`: a CSV row names an image file that does not exist,
+- `Status.BAD_ROW`: a CSV cell that should be a number does not parse or is out of range.
 
 A readable photo without EXIF is *not* an error: it is a usable frame whose altitude, yaw and
 field of view are unknown (None), so the query can still localize it with a `--gsd` override and
@@ -29,8 +29,9 @@ from typing import Any, Iterable, Optional
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
-from mapdb.errors import FlightError, InputError
-from mapdb.types import Frame
+from mapdb import camera
+from mapdb.errors import FlightError, FrameError
+from mapdb.types import Frame, Status
 
 logger = logging.getLogger(__name__)
 
@@ -38,6 +39,11 @@ IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
 FLIGHT_COLUMNS = [
     "image", "timestamp", "alt_agl_m", "yaw_deg", "hfov_deg", "focal_px", "lat", "lon",
 ]
+# Optional columns the query reads (schemas/flight.schema.json says what each means).
+ATTITUDE_COLUMNS = ["roll_deg", "pitch_deg"]  # mapdb convention (mapdb.camera)
+GIMBAL_COLUMNS = ["gimbal_yaw_deg", "gimbal_pitch_deg", "gimbal_roll_deg"]  # DJI convention
+CAMERA_COLUMNS = ["cx_px", "cy_px", "k1", "k2", "p1", "p2", "k3"]
+PRIOR_COLUMNS = ["prior_lat", "prior_lon", "prior_sigma_m"]
 FLIGHT_CSV_NAME = "flight.csv"  # a folder holding this file is read as that CSV (simulator output)
 
 # Valid ranges of the numeric CSV columns: (low, high, low_inclusive, high_inclusive); the same
@@ -49,7 +55,23 @@ CSV_RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "focal_px": (0.0, math.inf, False, False),
     "lat": (-90.0, 90.0, True, True),
     "lon": (-180.0, 180.0, True, True),
+    "roll_deg": (-90.0, 90.0, False, False),
+    "pitch_deg": (-90.0, 90.0, False, False),
+    "gimbal_yaw_deg": (-math.inf, math.inf, False, False),
+    "gimbal_pitch_deg": (-180.0, 180.0, True, True),
+    "gimbal_roll_deg": (-180.0, 180.0, True, True),
+    "cx_px": (-math.inf, math.inf, False, False),
+    "cy_px": (-math.inf, math.inf, False, False),
+    "k1": (-math.inf, math.inf, False, False),
+    "k2": (-math.inf, math.inf, False, False),
+    "p1": (-math.inf, math.inf, False, False),
+    "p2": (-math.inf, math.inf, False, False),
+    "k3": (-math.inf, math.inf, False, False),
+    "prior_lat": (-90.0, 90.0, True, True),
+    "prior_lon": (-180.0, 180.0, True, True),
+    "prior_sigma_m": (0.0, math.inf, False, False),
 }
+MAX_TILT_DEG = 80.0  # a camera tilted further from nadir than this sees the horizon
 
 # Sensor widths (mm) of cameras whose photos span the full sensor width, keyed by EXIF Model.
 # 16:9 photos of these cameras crop the sensor vertically, so the width still applies.
@@ -91,6 +113,9 @@ _XMP_KEYS = {  # meta key -> drone-dji XMP names (first found wins)
     "flight_yaw_deg": ("FlightYawDegree", "FlightYaw"),
     "flight_pitch_deg": ("FlightPitchDegree", "FlightPitch"),
     "flight_roll_deg": ("FlightRollDegree", "FlightRoll"),
+    "calibrated_focal_px": ("CalibratedFocalLength",),  # px of the full image (DJI enterprise)
+    "optical_center_x": ("CalibratedOpticalCenterX",),
+    "optical_center_y": ("CalibratedOpticalCenterY",),
     "xmp_lat": ("GpsLatitude", "Latitude"),
     "xmp_lon": ("GpsLongitude", "GpsLongtitude", "Longitude"),  # DJI misspells it on some models
 }
@@ -103,8 +128,9 @@ _IMAGE_ERRORS = (OSError, UnidentifiedImageError, SyntaxError, ValueError,
                  Image.DecompressionBombError)
 
 
-def _unreadable(path: Path, exc: BaseException) -> InputError:
-    return InputError(f"unreadable: {path}: {exc}; re-copy the file or remove it from the flight")
+def _unreadable(path: Path, exc: BaseException) -> FrameError:
+    return FrameError(Status.UNREADABLE,
+                      f"{path}: {exc}; re-copy the file or remove it from the flight")
 
 
 # --------------------------------------------------------------------------- metadata
@@ -152,7 +178,7 @@ def _xmp_packet(img: Image.Image, path: Path) -> bytes:
     return head[start:end] if start >= 0 and end > start else b""
 
 
-def parse_xmp(packet: bytes) -> dict[str, Optional[float]]:
+def parse_xmp(packet: bytes) -> dict[str, Any]:
     """DJI `drone-dji:` numbers from an XMP packet, written as attributes or as elements."""
     out: dict[str, Optional[float]] = {}
     for key, names in _XMP_KEYS.items():
@@ -163,7 +189,16 @@ def parse_xmp(packet: bytes) -> dict[str, Optional[float]]:
             if m:
                 out[key] = _num(m.group(1))
                 break
+    m = re.search(rb"""drone-dji:DewarpData(?:\s*=\s*["']|\s*>)([^"'<]*)""", packet)
+    out["dewarp"] = _dewarp(m.group(1).decode("ascii", "replace")) if m else None
     return out
+
+
+def _dewarp(text: str) -> Optional[tuple[float, ...]]:
+    """DJI DewarpData 'date;fx,fy,cx,cy,k1,k2,p1,p2,k3' (cx, cy: offsets from the image centre)
+    -> the 9 numbers, None when it does not parse."""
+    vals = [_num(v) for v in text.split(";")[-1].split(",")]
+    return tuple(vals) if len(vals) == 9 and None not in vals else None  # type: ignore[return-value]
 
 
 def _iso_time(exif_time: Optional[str], offset: Optional[str]) -> Optional[str]:
@@ -185,7 +220,7 @@ def read_photo_metadata(path: Path) -> dict:
     roll_deg, focal_mm, focal_35mm, focal_plane_xres, focal_plane_unit, exif_width, make, model,
     datetime (ISO 8601), orientation, width/height (as displayed, after EXIF Orientation),
     raw_width/raw_height (as stored), format, has_exif (bool).
-    Raises InputError('unreadable: ...') when the file cannot be opened as an image.
+    Raises FrameError(UNREADABLE) when the file cannot be opened as an image.
     """
     path = Path(path)
     try:
@@ -223,25 +258,47 @@ def read_photo_metadata(path: Path) -> dict:
         raw_width=raw_w, raw_height=raw_h, format=fmt, has_exif=has_exif,
     )
     meta.update({k: v for k, v in xmp.items() if not k.startswith("xmp_")})
+    meta.update(_principal_point(meta))
     return meta
+
+
+def _principal_point(meta: dict) -> dict:
+    """cx_px, cy_px, distortion of the stored image from DJI XMP calibration (orientation 1
+    only: a rotated display would need them rotated too); {} when absent."""
+    if meta["orientation"] != 1:
+        return {}
+    w, h = meta["raw_width"], meta["raw_height"]
+    out: dict = {}
+    dw = meta.get("dewarp")
+    if meta.get("optical_center_x") is not None and meta.get("optical_center_y") is not None:
+        out["cx_px"], out["cy_px"] = meta["optical_center_x"], meta["optical_center_y"]
+    elif dw is not None:
+        out["cx_px"], out["cy_px"] = (w - 1) / 2 + dw[2], (h - 1) / 2 + dw[3]
+    if dw is not None:
+        out["distortion"] = tuple(dw[4:9])
+    return out
 
 
 def camera_focal_px(meta: dict) -> Optional[float]:
     """Focal length in pixels of the stored image (orientation-independent), None when unknown.
 
-    Order: focal length + known sensor width of the camera Model; focal length + EXIF
-    FocalPlaneXResolution; 35 mm-equivalent focal length (diagonal-based, 43.27 mm).
+    Order: DJI XMP CalibratedFocalLength, DewarpData fx; focal length + known sensor width of
+    the camera Model; focal length + EXIF FocalPlaneXResolution; 35 mm-equivalent focal length (diagonal-based, 43.27 mm).
     """
     w, h = meta.get("raw_width"), meta.get("raw_height")
     if not w or not h:
         return None
+    scale = w / meta["exif_width"] if meta.get("exif_width") else 1.0  # resized copies
+    if meta.get("calibrated_focal_px"):
+        return meta["calibrated_focal_px"] * scale
+    if meta.get("dewarp"):
+        return meta["dewarp"][0] * scale
     f_mm = meta.get("focal_mm")
     model = (meta.get("model") or "").upper()
     if f_mm and model in SENSOR_WIDTH_MM:
         return f_mm * w / SENSOR_WIDTH_MM[model]
     res, unit = meta.get("focal_plane_xres"), _UNIT_MM.get(int(meta.get("focal_plane_unit") or 0))
     if f_mm and res and unit:
-        scale = w / meta["exif_width"] if meta.get("exif_width") else 1.0  # resized copies
         return f_mm * res / unit * scale
     f35 = meta.get("focal_35mm")
     if f35:
@@ -274,7 +331,7 @@ def _tail_ok(path: Path, fmt: Optional[str]) -> Optional[bool]:
 
 
 def check_complete(path: Path) -> None:
-    """Raise InputError('unreadable: ...') if the image is truncated or does not decode.
+    """Raise FrameError(UNREADABLE) if the image is truncated or does not decode.
 
     A file whose end marker is in place is accepted without decoding; otherwise (or for formats
     without one) a reduced-size decode decides, so real trailing junk does not reject a photo.
@@ -294,7 +351,7 @@ def load_image(frame: Frame, max_side: Optional[int] = None) -> np.ndarray:
 
     max_side: downscale so the longer side is at most this many pixels; JPEGs are then decoded
     at a reduced DCT scale (Pillow draft) first, which makes 4000 px photos cheap.
-    Raises InputError('unreadable: ...') for a missing, truncated or undecodable file.
+    Raises FrameError(UNREADABLE) for a missing, truncated or undecodable file.
     """
     path = Path(frame.path)
     try:
@@ -336,14 +393,37 @@ def _natural_key(name: str) -> list:
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
+# Displayed camera axes in stored camera axes, per EXIF Orientation (x right, y down, z optical).
+_ORIENTATION_AXES = {
+    3: np.diag([-1.0, -1.0, 1.0]),
+    6: np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
+    8: np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
+}
+
+
+def photo_attitude(meta: dict) -> tuple[Optional[float], Optional[float], Optional[float]]:
+    """(yaw, roll, pitch) of the image as displayed, mapdb convention, from DJI XMP gimbal angles
+    (flight yaw when the gimbal's is absent); None where unknown. Without a gimbal pitch the
+    camera is assumed nadir-looking (roll and pitch unknown)."""
+    yaw = meta["gimbal_yaw_deg"] if meta["gimbal_yaw_deg"] is not None else meta["flight_yaw_deg"]
+    if yaw is None:
+        return None, None, None
+    pitch = meta["gimbal_pitch_deg"]
+    q = _ORIENTATION_AXES.get(meta["orientation"], np.eye(3))
+    if pitch is None:
+        return camera.attitude(camera.camera_to_enu(yaw) @ q)[0], None, None
+    r = camera.from_aerospace(yaw, pitch, meta["gimbal_roll_deg"] or 0.0) @ q
+    return camera.attitude(r)
+
+
 def _photo_frame(path: Path, name: str) -> Frame:
-    """A Frame from one photo's metadata; per-frame problems become Frame.error."""
+    """A Frame from one photo's metadata; per-frame problems become Frame.status / error."""
     try:
         meta = read_photo_metadata(path)
         check_complete(path)
-    except InputError as exc:
+    except FrameError as exc:
         logger.warning("%s", exc)
-        return Frame(name=name, path=path, error=str(exc))
+        return Frame(name=name, path=path, status=exc.status, error=str(exc))
     if not meta["has_exif"]:
         logger.warning("%s: no EXIF; altitude, yaw and field of view unknown (pass --gsd or give a "
                        "flight CSV)", path)
@@ -352,17 +432,16 @@ def _photo_frame(path: Path, name: str) -> Frame:
         logger.warning("%s: RelativeAltitude %.1f m is not above ground; altitude unknown",
                        path, alt)
         alt = None
-    pitch = meta["gimbal_pitch_deg"]
-    if pitch is not None and pitch > -60:
-        logger.warning("%s: gimbal pitch %.0f deg is far from nadir (-90); localization assumes a "
-                       "downward camera", path, pitch)
-    yaw = meta["gimbal_yaw_deg"] if meta["gimbal_yaw_deg"] is not None else meta["flight_yaw_deg"]
-    if yaw is not None:  # logged yaw refers to the sensor's top; frames are used as displayed
-        yaw += _ORIENTATION_YAW.get(meta["orientation"], 0.0)
+    yaw, roll, pitch = photo_attitude(meta)
+    if roll is not None and camera.tilt_deg(roll, pitch) > MAX_TILT_DEG:
+        logger.warning("%s: the camera looks %.0f deg from nadir (gimbal pitch %s); attitude "
+                       "ignored", path, camera.tilt_deg(roll, pitch), meta["gimbal_pitch_deg"])
+        roll = pitch = None
     return Frame(
-        name=name, path=path, timestamp=meta["datetime"], alt_agl_m=alt,
-        yaw_deg=None if yaw is None else yaw % 360.0,
+        name=name, path=path, timestamp=meta["datetime"], alt_agl_m=alt, yaw_deg=yaw,
+        roll_deg=roll, pitch_deg=pitch,
         hfov_deg=camera_hfov(meta), focal_px=camera_focal_px(meta),
+        cx_px=meta.get("cx_px"), cy_px=meta.get("cy_px"), distortion=meta.get("distortion"),
         width=meta["width"], height=meta["height"], gt_lat=meta["lat"], gt_lon=meta["lon"],
     )
 
@@ -397,12 +476,31 @@ def _parse_cell(column: str, text: str) -> tuple[Optional[float], Optional[str]]
     return v, None
 
 
+def _csv_attitude(v: dict) -> tuple[Optional[float], Optional[float], Optional[float]]:
+    """(yaw, roll, pitch), mapdb convention, from the row's yaw/roll/pitch columns, else from its
+    DJI gimbal columns; None where unknown."""
+    yaw = v["yaw_deg"] if v["yaw_deg"] is not None else v["gimbal_yaw_deg"]
+    if v["roll_deg"] is not None or v["pitch_deg"] is not None or v["gimbal_pitch_deg"] is None:
+        roll, pitch = v["roll_deg"], v["pitch_deg"]
+        if (roll is None) != (pitch is None):  # one tilt logged: the other is level
+            roll, pitch = roll or 0.0, pitch or 0.0
+        return (None if yaw is None else yaw % 360.0), roll, pitch
+    g = camera.from_aerospace(yaw or 0.0, v["gimbal_pitch_deg"], v["gimbal_roll_deg"] or 0.0)
+    y, roll, pitch = camera.attitude(g)
+    return (None if yaw is None else y), roll, pitch
+
+
+def _bad_frame(status: Status, msg: str, **fields) -> Frame:
+    logger.warning("%s: %s", status, msg)
+    return Frame(**fields, status=status, error=msg)
+
+
 def _csv_frame(csv_path: Path, line: int, row: dict) -> Frame:
     name = (row.get("image") or "").strip()
     where = f"{csv_path.name} line {line}"
     if not name:
-        return Frame(name=f"<{where}>", path=csv_path,
-                     error=f"bad_row: {where}: empty image cell; give the image path")
+        return _bad_frame(Status.BAD_ROW, f"{where}: empty image cell; give the image path",
+                          name=f"<{where}>", path=csv_path)
     path = csv_path.parent / name
     values: dict[str, Optional[float]] = {}
     problems = []
@@ -410,29 +508,35 @@ def _csv_frame(csv_path: Path, line: int, row: dict) -> Frame:
         values[col], problem = _parse_cell(col, row.get(col) or "")
         if problem:
             problems.append(problem)
-    if (values["lat"] is None) != (values["lon"] is None) and not problems:
-        problems.append("lat and lon must be given together")
-    yaw = values["yaw_deg"]
+    for a, b in (("lat", "lon"), ("prior_lat", "prior_lon"), ("cx_px", "cy_px")):
+        if (values[a] is None) != (values[b] is None) and not problems:
+            problems.append(f"{a} and {b} must be given together")
+    yaw, roll, pitch = _csv_attitude(values)
+    if roll is not None and camera.tilt_deg(roll, pitch) > MAX_TILT_DEG and not problems:
+        problems.append(f"the attitude (roll {roll:g}, pitch {pitch:g}) looks "
+                        f"{camera.tilt_deg(roll, pitch):.0f} deg from nadir, above "
+                        f"{MAX_TILT_DEG:g}")
+    dist = [values[k] for k in ("k1", "k2", "p1", "p2", "k3")]
     fields = dict(
         name=name, path=path, timestamp=(row.get("timestamp") or "").strip() or None,
-        alt_agl_m=values["alt_agl_m"], yaw_deg=None if yaw is None else yaw % 360.0,
+        alt_agl_m=values["alt_agl_m"], yaw_deg=yaw, roll_deg=roll, pitch_deg=pitch,
         hfov_deg=values["hfov_deg"], focal_px=values["focal_px"],
-        gt_lat=values["lat"], gt_lon=values["lon"],
+        cx_px=values["cx_px"], cy_px=values["cy_px"],
+        distortion=tuple(v or 0.0 for v in dist) if any(v is not None for v in dist) else None,
+        prior_lat=values["prior_lat"], prior_lon=values["prior_lon"],
+        prior_sigma_m=values["prior_sigma_m"], gt_lat=values["lat"], gt_lon=values["lon"],
     )
     if problems:
-        msg = f"bad_row: {where}: {'; '.join(problems)}; fix the cell or leave it empty"
-        logger.warning("%s", msg)
-        return Frame(**fields, error=msg)
+        return _bad_frame(Status.BAD_ROW, f"{where}: {'; '.join(problems)}; fix the cell or "
+                          "leave it empty", **fields)
     if not path.is_file():
-        msg = f"missing: {where}: {path} not found (image paths are relative to the CSV's folder)"
-        logger.warning("%s", msg)
-        return Frame(**fields, error=msg)
+        return _bad_frame(Status.MISSING, f"{where}: {path} not found (image paths are relative "
+                          "to the CSV's folder)", **fields)
     try:
         meta = read_photo_metadata(path)
         check_complete(path)
-    except InputError as exc:
-        logger.warning("%s", exc)
-        return Frame(**fields, error=str(exc))
+    except FrameError as exc:
+        return _bad_frame(exc.status, str(exc), **fields)
     return Frame(**fields, width=meta["width"], height=meta["height"])
 
 
@@ -460,7 +564,7 @@ def read_flight(path: Path) -> list[Frame]:
 
     A folder is read as its `flight.csv` when it has one, else as its photos sorted by name
     (numbers in names compare as numbers). Raises FlightError when the flight as a whole is
-    unusable; a bad frame gets `Frame.error` instead.
+    unusable; a bad frame gets `Frame.status` instead.
     """
     path = Path(path)
     if path.is_dir():
@@ -475,7 +579,7 @@ def read_flight(path: Path) -> list[Frame]:
     else:
         raise FlightError(f"{path}: no such file or folder; give a folder of photos or a flight "
                           "CSV")
-    bad = sum(f.error is not None for f in frames)
+    bad = sum(f.status is not None for f in frames)
     logger.info("%s: %d frames, %d with errors", path, len(frames), bad)
     return frames
 

@@ -13,11 +13,12 @@ from affine import Affine
 
 
 def project(h: np.ndarray, xy) -> np.ndarray:
-    """Apply a 3x3 homography to (N, 2) or (2,) points."""
-    pts = np.atleast_2d(np.asarray(xy, np.float64))
-    p = np.c_[pts, np.ones(len(pts))] @ np.asarray(h, np.float64).T
-    out = p[:, :2] / p[:, 2:3]
-    return out[0] if np.ndim(xy) == 1 else out
+    """Apply a 3x3 homography to points (..., 2) (e.g. (N, 2) or one point (2,)) -> same shape,
+    float64."""
+    xy = np.asarray(xy, np.float64)
+    pts = xy.reshape(-1, 2)
+    p = np.concatenate([pts, np.ones((len(pts), 1))], axis=1) @ np.asarray(h, np.float64).T
+    return (p[:, :2] / p[:, 2:3]).reshape(xy.shape)
 
 
 def tile_to_world(transform: Affine, xy) -> tuple[float, float]:

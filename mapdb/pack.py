@@ -10,13 +10,11 @@ anything it cannot trust (not HDF5, truncated, unfinished, other schema version,
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import io
 import json
 import logging
 import math
-import os
 from datetime import datetime, timezone
 from functools import cached_property
 from pathlib import Path
@@ -27,7 +25,8 @@ import numpy as np
 from affine import Affine
 
 from mapdb import __version__
-from mapdb.errors import NoSpaceError, PackError
+from mapdb.errors import PackError
+from mapdb.outputs import check_outputs, is_enospc, write_error
 from mapdb.types import Tile, TileSpec
 
 logger = logging.getLogger(__name__)
@@ -71,22 +70,6 @@ INDEX = "index/faiss"  # serialized faiss index, uint8 (nbytes,), contiguous
 ROW_DATASETS = tuple(c[0] for c in COLUMNS.values()) + (JPEG_OFFSET, JPEG_LENGTH)
 DATASETS = ROW_DATASETS + (JPEG_BYTES, INDEX)
 BATCH_KEYS = tuple(COLUMNS) + ("jpeg",)
-
-
-def _is_enospc(exc: BaseException) -> bool:
-    # h5py often reports the C library's errno only inside its message.
-    text = str(exc)
-    return (getattr(exc, "errno", None) == errno.ENOSPC or "No space left" in text
-            or "errno = 28," in text)
-
-
-def _write_error(exc: OSError, path: Path) -> PackError:
-    if isinstance(exc, PackError):
-        return exc
-    if _is_enospc(exc):
-        return NoSpaceError(f"no space left on device writing {path}; free space and re-run the "
-                            f"same command to resume")
-    return PackError(f"cannot write {path}: {exc}; check the disk and re-run the same command")
 
 
 def _json_default(obj: Any) -> Any:
@@ -166,13 +149,7 @@ class PackWriter:
         opened is replaced, with a warning. Rows beyond the committed count are dropped.
         """
         path = Path(partial_path)
-        parent = path.parent if str(path.parent) else Path(".")
-        if not parent.is_dir():
-            raise PackError(f"cannot write {path}: directory {parent} does not exist; create it or "
-                            f"choose another output path")
-        if not os.access(parent, os.W_OK | os.X_OK):
-            raise PackError(f"cannot write {path}: directory {parent} is not writable; fix its "
-                            f"permissions or choose another output path")
+        check_outputs({"partial pack": path}, overwrite=True, error=PackError)
         mask_shape = (int(tile_px), math.ceil(int(tile_px) / 8))
         if len(dense_shape) != 3:
             raise ValueError(f"dense_shape must be (h, w, C), got {dense_shape}")
@@ -193,7 +170,7 @@ class PackWriter:
         except OSError as exc:
             if f is not None:
                 _close_quietly(f)
-            raise _write_error(exc, path) from None
+            raise write_error(exc, path) from None
         writer = cls(f, path, manifest, row_shapes)
         if writer.committed:
             logger.info("resuming %s at row %d (candidate %d)", path, writer.committed,
@@ -206,7 +183,7 @@ class PackWriter:
         try:
             f = h5py.File(path, "r+", libver=LIBVER)
         except OSError as exc:
-            if _is_enospc(exc):
+            if is_enospc(exc):
                 raise
             logger.warning("%s is unreadable (%s); starting the build over", path, exc)
             path.unlink()
@@ -336,7 +313,7 @@ class PackWriter:
             self._f.flush()  # the rows are on disk before the commit says so
             self._commit(stop, int(cols["candidate"][-1]))
         except OSError as exc:
-            raise _write_error(exc, self.path) from None
+            raise write_error(exc, self.path) from None
         self.committed, self.last_candidate, self._blob_end = stop, int(cols["candidate"][-1]), \
             blob_stop
 
@@ -387,7 +364,7 @@ class PackWriter:
             self._f.flush()
             self._f.close()
         except OSError as exc:
-            raise _write_error(exc, self.path) from None
+            raise write_error(exc, self.path) from None
         self._manifest = final
         logger.info("finalized %s: %d tiles, %s index", self.path, self.committed, index_kind)
 

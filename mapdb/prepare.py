@@ -25,6 +25,7 @@ class Prepared:
     level: int  # pack level whose gsd this is
     yaw_deg: float  # heading of the original image's top, clockwise from north, as hypothesised
     center: tuple[float, float]  # (x, y) px in `image` of the original image centre
+    to_prep: np.ndarray  # (3, 3) original image px -> `image` px (pixel-corner convention)
 
 
 def nearest_level(frame_gsd: float, levels: Sequence[float]) -> int:
@@ -110,7 +111,8 @@ def prepare(image: np.ndarray, image_gsd: float, level: int, level_gsd: float,
     out, mask, m = rotate_scale(image, yaw_deg, scale)
     h, w = image.shape[:2]
     cx, cy = m @ np.array([w / 2.0, h / 2.0, 1.0])
-    return Prepared(out, mask, level_gsd, level, yaw_deg % 360.0, (float(cx), float(cy)))
+    return Prepared(out, mask, level_gsd, level, yaw_deg % 360.0, (float(cx), float(cy)),
+                    np.vstack([m, [0.0, 0.0, 1.0]]))
 
 
 def center_crop(prep: Prepared, size: int) -> tuple[np.ndarray, tuple[int, int]]:
@@ -124,3 +126,15 @@ def center_crop(prep: Prepared, size: int) -> tuple[np.ndarray, tuple[int, int]]
     if sx1 > sx0 and sy1 > sy0:
         out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = prep.image[sy0:sy1, sx0:sx1]
     return out, (x0, y0)
+
+
+def crop_mask(mask: np.ndarray, offset: tuple[int, int], size: int) -> np.ndarray:
+    """The `size` x `size` crop of `mask` at `offset` (x0, y0), False outside it (as
+    `center_crop` pads the image)."""
+    ox, oy = offset
+    out = np.zeros((size, size), bool)
+    h, w = mask.shape
+    sx0, sy0, sx1, sy1 = max(ox, 0), max(oy, 0), min(ox + size, w), min(oy + size, h)
+    if sx1 > sx0 and sy1 > sy0:
+        out[sy0 - oy:sy1 - oy, sx0 - ox:sx1 - ox] = mask[sy0:sy1, sx0:sx1]
+    return out

@@ -49,6 +49,7 @@ from typing import Optional, Tuple, Union
 import cv2
 import numpy as np
 
+from mapdb.camera import camera_to_enu
 from mapdb.errors import GeorefError, InputError, RasterReadError
 
 logger = logging.getLogger(__name__)
@@ -144,19 +145,6 @@ class Pose:
     yaw_deg: float  # true heading of the image top, degrees clockwise from true north
     roll_deg: float = 0.0  # optical axis towards the image right
     pitch_deg: float = 0.0  # optical axis towards the image top
-
-
-def camera_to_enu(yaw_deg: float, roll_deg: float = 0.0, pitch_deg: float = 0.0) -> np.ndarray:
-    """(3, 3) rotation taking camera-frame vectors (x right, y down, z optical axis) to local
-    east/north/up. Nadir camera whose image top faces heading `yaw` (clockwise from north)."""
-    t = math.radians(yaw_deg)
-    c, s = math.cos(t), math.sin(t)
-    # columns: image right -> heading yaw+90, image down -> heading yaw+180, optical axis -> down
-    nadir = np.array([[c, -s, 0.0], [-s, -c, 0.0], [0.0, 0.0, -1.0]])
-    p, r = math.radians(pitch_deg), math.radians(roll_deg)
-    rx = np.array([[1, 0, 0], [0, math.cos(p), -math.sin(p)], [0, math.sin(p), math.cos(p)]])
-    ry = np.array([[math.cos(r), 0, math.sin(r)], [0, 1, 0], [-math.sin(r), 0, math.cos(r)]])
-    return nadir @ ry @ rx
 
 
 def ground_offsets(rays: np.ndarray, pose: Pose) -> tuple[np.ndarray, np.ndarray]:

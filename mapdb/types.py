@@ -7,6 +7,7 @@ every module can use them without pulling torch, h5py or faiss.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import Enum
 from pathlib import Path
 from typing import Optional, Tuple
 
@@ -71,12 +72,50 @@ class Tile:
         return float(self.mask.mean())
 
 
+class Status(str, Enum):
+    """Per-frame outcome of a query: one row of fixes.csv has exactly one. A `str` enum, so it
+    is written and compared as its value ('ok', 'no_match', ...)."""
+
+    OK = "ok"  # a verified fix
+    NO_MATCH = "no_match"  # no candidate verified well enough
+    AMBIGUOUS = "ambiguous"  # two places verified about equally well: a guess, not a fix
+    INCONSISTENT = "inconsistent"  # verified, but contradicts the locked track (kept for inspection)
+    IMPLAUSIBLE = "implausible"  # verified, but the camera pose it implies is impossible
+    NO_SCALE = "no_scale"  # the frame's ground resolution is unknown or far from every pack level
+    UNREADABLE = "unreadable"  # the image cannot be decoded (truncated, not an image)
+    MISSING = "missing"  # the log names an image file that does not exist
+    BAD_ROW = "bad_row"  # the log's row for this frame does not parse or is out of range
+    ERROR = "error"  # an internal error on this frame (logged); the flight goes on
+
+    def __str__(self) -> str:
+        return self.value
+
+
+class Position(str, Enum):
+    """What a fix's lat/lon/x/y are."""
+
+    CAMERA = "camera"  # the ground point vertically below the camera (the drone)
+    CENTRE = "centre"  # the image centre's ground point (intrinsics unknown: the paper's answer)
+
+    def __str__(self) -> str:
+        return self.value
+
+
+Distortion = Tuple[float, float, float, float, float]  # OpenCV (k1, k2, p1, p2, k3)
+
+
 @dataclass(frozen=True)
 class Frame:
     """One camera frame of a flight and what the log says about it.
 
     Ground truth (`gt_lat`, `gt_lon`) is carried for evaluation only; localization never reads it.
-    `error` is set when the frame's metadata could not be read; the frame then gets that status.
+    A frame whose metadata could not be read has `status` set (UNREADABLE, MISSING, BAD_ROW) and
+    `error` saying why; the query then reports that status for it.
+
+    Camera attitude (`roll_deg`, `pitch_deg`, `yaw_deg`) is mapdb's nadir-relative convention
+    (see `mapdb.camera`): yaw = heading of the image top, degrees clockwise from true north;
+    pitch = tilt of the optical axis from nadir towards the image top (DJI gimbal pitch + 90);
+    roll = tilt towards the image right. All are priors, not facts.
     """
 
     name: str  # as written in fixes.csv `image` column (path relative to the flight root)
@@ -90,7 +129,16 @@ class Frame:
     height: Optional[int] = None
     gt_lat: Optional[float] = None
     gt_lon: Optional[float] = None
-    error: Optional[str] = None  # short status ('unreadable', 'no_exif', ...) + message after ':'
+    roll_deg: Optional[float] = None  # camera attitude prior, mapdb convention (see above)
+    pitch_deg: Optional[float] = None
+    cx_px: Optional[float] = None  # principal point, full-image px (None: the image centre)
+    cy_px: Optional[float] = None
+    distortion: Optional[Distortion] = None  # OpenCV radial/tangential coefficients, full image
+    prior_lat: Optional[float] = None  # a position prior for this frame (an INS estimate)
+    prior_lon: Optional[float] = None
+    prior_sigma_m: Optional[float] = None  # its 1-sigma horizontal uncertainty, metres
+    status: Optional[Status] = None  # set when the frame cannot be localized at all
+    error: Optional[str] = None  # why (names the file or row and the fix)
 
     def hfov(self) -> Optional[float]:
         """Horizontal field of view in degrees from hfov or focal_px, None when unknown."""
@@ -100,8 +148,16 @@ class Frame:
             return float(np.degrees(2 * np.arctan(self.width / (2 * self.focal_px))))
         return None
 
+    def focal(self) -> Optional[float]:
+        """Focal length in pixels of the full image from focal_px or hfov, None when unknown."""
+        if self.focal_px is not None:
+            return float(self.focal_px)
+        if self.hfov_deg is not None and self.width:
+            return float(self.width / (2 * np.tan(np.radians(self.hfov_deg) / 2)))
+        return None
+
     def gsd(self) -> Optional[float]:
-        """Ground sampling distance of the full-resolution image in metres/pixel."""
+        """Nadir ground sampling distance of the full-resolution image in metres/pixel."""
         fov = self.hfov()
         if fov is None or self.alt_agl_m is None or not self.width or self.alt_agl_m <= 0:
             return None
@@ -111,19 +167,43 @@ class Frame:
 
 @dataclass
 class Fix:
-    """The localization result of one frame: one row of fixes.csv."""
+    """The localization result of one frame: one row of fixes.csv (`schemas/fixes.schema.json`).
+
+    With `position` CAMERA, lat/lon/x/y are the ground point vertically below the camera and
+    ground_lat/ground_lon the image centre's ground point; with CENTRE (intrinsics unknown) both
+    are the image centre's.
+    """
 
     image: str
-    status: str  # 'ok' or a short reason: no_match, unreadable, no_scale, ...
+    status: Status
     lat: Optional[float] = None
     lon: Optional[float] = None
     x: Optional[float] = None  # working CRS
     y: Optional[float] = None
     crs: Optional[str] = None  # e.g. 'EPSG:32615'
-    yaw_deg: Optional[float] = None  # estimated heading, degrees clockwise from north
+    yaw_deg: Optional[float] = None  # estimated heading, degrees clockwise from true north
     inliers: int = 0
     score: float = 0.0
     tile: int = -1  # pack tile index of the verified match, -1 if none
     ms_total: float = 0.0
+    alt_m: Optional[float] = None  # estimated camera height above the map surface
+    roll_deg: Optional[float] = None  # estimated camera attitude, mapdb convention
+    pitch_deg: Optional[float] = None
+    ground_lat: Optional[float] = None  # the image centre's ground point
+    ground_lon: Optional[float] = None
+    position: Optional[Position] = None
+    sigma_e_m: Optional[float] = None  # 1-sigma horizontal uncertainty of (x, y), metres
+    sigma_n_m: Optional[float] = None
+    cov_en_m2: Optional[float] = None  # east-north covariance, m^2
+    confidence: Optional[float] = None  # probability that the fix is within 25 m
     ms: dict = field(default_factory=dict)  # per-stage milliseconds (written with --profile)
     message: str = ""  # human detail for a failure, logged, not a CSV column
+
+    def __post_init__(self) -> None:
+        self.status = Status(self.status)
+        if self.position is not None:
+            self.position = Position(self.position)
+
+    @property
+    def ok(self) -> bool:
+        return self.status is Status.OK

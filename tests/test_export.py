@@ -1,4 +1,4 @@
-"""mapdb.export: GeoJSON (a Point per ok fix + the track LineString) and KML, written atomically."""
+"""mapdb.query.output tracks: GeoJSON (a Point per ok fix + the track LineString) and KML, written atomically."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import xml.etree.ElementTree as ET
 
 import pytest
 
-from mapdb.export import geojson, write_geojson, write_kml
+from mapdb.query.output import geojson, write_geojson, write_kml
 from mapdb.types import Fix
 
 KML = "{http://www.opengis.net/kml/2.2}"

@@ -19,14 +19,14 @@ def model():
     return xfeat.load(pretrained=True)
 
 
-def check_features(out, w, h, conf=fine.default_conf):
+def check_features(out, w, h, conf=fine.DEFAULT):
     k, s, d = out["keypoints"], out["scores"], out["descriptors"]
     assert k.dtype == s.dtype == d.dtype == np.float32
     assert k.shape == (len(s), 2) and d.shape == (len(s), 64)
     if len(s):
         assert (k[:, 0] >= 0).all() and (k[:, 0] < w).all()
         assert (k[:, 1] >= 0).all() and (k[:, 1] < h).all()
-        assert (s > conf["threshold"]).all() and (np.diff(s) <= 0).all()
+        assert (s > conf.threshold).all() and (np.diff(s) <= 0).all()
         assert np.allclose(np.linalg.norm(d, axis=1), 1, atol=1e-5)
 
 

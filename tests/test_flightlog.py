@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 
 from mapdb import flightlog
-from mapdb.errors import FlightError, InputError
+from mapdb.errors import FlightError, FrameError
 from mapdb.flightlog import (
     FLIGHT_COLUMNS,
     camera_hfov,
@@ -22,7 +22,7 @@ from mapdb.flightlog import (
     read_photo_metadata,
     write_flight_csv,
 )
-from mapdb.types import Frame
+from mapdb.types import Frame, Status
 
 SCHEMA = Path(__file__).resolve().parents[1] / "schemas" / "flight.schema.json"
 
@@ -67,7 +67,7 @@ def test_brighton_photos_parse(shared_data):
         truth = {r["filename"]: r for r in csv.DictReader(f)}
     for fr in frames:
         t = truth[fr.name]
-        assert fr.error is None
+        assert fr.status is None
         assert fr.alt_agl_m == pytest.approx(float(t["rel_alt_m"]), abs=1e-6)
         assert 38 < fr.alt_agl_m < 42
         assert fr.yaw_deg == pytest.approx(float(t["gimbal_yaw_deg"]) % 360, abs=1e-6)
@@ -95,9 +95,10 @@ def test_brighton_load_image_mpo_and_truncated_copy(shared_data, tmp_path):
     data = src.read_bytes()
     cut.write_bytes(data[: len(data) // 2])
     bad = read_flight(tmp_path)[0]
-    assert bad.error.startswith("unreadable") and "DJI_0018.JPG" in bad.error
-    with pytest.raises(InputError, match="^unreadable:"):
+    assert bad.status is Status.UNREADABLE and "DJI_0018.JPG" in bad.error
+    with pytest.raises(FrameError, match="DJI_0018.JPG: ") as exc:
         load_image(Frame(name=cut.name, path=cut), max_side=1000)
+    assert exc.value.status is Status.UNREADABLE
 
 
 # --------------------------------------------------------------------------- photos
@@ -106,7 +107,7 @@ def test_brighton_load_image_mpo_and_truncated_copy(shared_data, tmp_path):
 def test_photo_exif_and_xmp_elements(tmp_path):
     dji_like_jpeg(tmp_path / "a.jpg")
     (fr,) = read_flight(tmp_path)
-    assert fr.error is None
+    assert fr.status is None
     assert fr.alt_agl_m == pytest.approx(52.5)
     assert fr.yaw_deg == pytest.approx(239.5)  # -120.5 modulo 360
     assert fr.gt_lat == pytest.approx(-(46 + 50 / 60 + 33.3855 / 3600), abs=1e-7)
@@ -158,7 +159,7 @@ def test_load_image_downscales_large_jpeg(tmp_path):
 def test_photo_without_exif_is_usable_with_unknowns(tmp_path):
     Image.fromarray(noise_rgb(30, 50)).save(tmp_path / "plain.png")
     (fr,) = read_flight(tmp_path)
-    assert fr.error is None  # usable: the query needs --gsd or reports no scale
+    assert fr.status is None  # usable: the query needs --gsd or reports no scale
     assert (fr.width, fr.height) == (50, 30)
     assert fr.alt_agl_m is None and fr.yaw_deg is None and fr.hfov() is None and fr.gsd() is None
     assert fr.gt_lat is None
@@ -173,17 +174,18 @@ def test_truncated_and_garbage_photos_get_unreadable_status(tmp_path):
     (tmp_path / "f_03.png").write_bytes(b"not an image at all")
     frames = read_flight(tmp_path)
     assert [f.name for f in frames] == ["f_01.jpg", "f_02.jpg", "f_03.png"]
-    assert frames[0].error is None
+    assert frames[0].status is None
     for fr in frames[1:]:
-        assert fr.error.startswith("unreadable: ") and fr.name in fr.error
-        with pytest.raises(InputError, match="^unreadable:"):
+        assert fr.status is Status.UNREADABLE and fr.name in fr.error
+        with pytest.raises(FrameError, match=fr.name) as exc:
             load_image(fr)
+        assert exc.value.status is Status.UNREADABLE
 
 
 def test_jpeg_with_trailing_bytes_is_not_truncated(tmp_path):
     path = dji_like_jpeg(tmp_path / "t.jpg")
     path.write_bytes(path.read_bytes() + b"vendor trailer")
-    assert read_flight(path)[0].error is None
+    assert read_flight(path)[0].status is None
 
 
 def test_folder_sorted_naturally_and_non_images_ignored(tmp_path):
@@ -229,7 +231,7 @@ def test_csv_relative_paths_values_and_bad_rows(tmp_path, monkeypatch):
                           ["image", "timestamp", "alt_agl_m", "yaw_deg", "hfov_deg", "focal_px",
                            "lat", "lon", "roll_deg"],
                           [["frames/f0.png", "2024-05-01T10:00:00", "120", "370", "60", "", "48.1",
-                            "14.2", "zz"],
+                            "14.2", "1.5"],
                            ["frames/f1.png", "", "abc", "", "", "", "", "", ""],
                            ["frames/f2.png", "", " 80.5 ", "", "", "500", "", "", ""],
                            ["frames/nope.png", "", "100", "", "", "", "", "", ""],
@@ -239,17 +241,19 @@ def test_csv_relative_paths_values_and_bad_rows(tmp_path, monkeypatch):
     assert [f.name for f in frames] == ["frames/f0.png", "frames/f1.png", "frames/f2.png",
                                         "frames/nope.png", "frames/f3.png"]
     f0, f1, f2, f3, f4 = frames
-    assert f0.error is None and (f0.width, f0.height) == (64, 48)
+    assert f0.status is None and (f0.width, f0.height) == (64, 48)
     assert f0.path.resolve() == (tmp_path / "frames" / "f0.png").resolve()
     assert (f0.alt_agl_m, f0.yaw_deg, f0.hfov_deg) == (120.0, 10.0, 60.0)
     assert (f0.gt_lat, f0.gt_lon, f0.timestamp) == (48.1, 14.2, "2024-05-01T10:00:00")
+    assert (f0.roll_deg, f0.pitch_deg) == (1.5, 0.0)  # one tilt logged: the other is level
     assert f0.gsd() == pytest.approx(2 * 120 * math.tan(math.radians(30)) / 64)
-    assert f1.error.startswith("bad_row: flight.csv line 3: alt_agl_m='abc'")
-    assert f2.error is None and f2.alt_agl_m == 80.5 and f2.focal_px == 500.0
+    assert f1.status is Status.BAD_ROW and f1.error.startswith("flight.csv line 3: alt_agl_m='abc'")
+    assert f2.status is None and f2.alt_agl_m == 80.5 and f2.focal_px == 500.0
     assert f2.hfov_deg is None
     assert f2.hfov() == pytest.approx(math.degrees(2 * math.atan(64 / 1000)))
-    assert f3.error.startswith("missing: flight.csv line 5") and "nope.png" in f3.error
-    assert f4.error.startswith("bad_row") and all(k in f4.error for k in ("alt_agl_m", "hfov_deg",
+    assert f3.status is Status.MISSING and f3.error.startswith("flight.csv line 5")
+    assert "nope.png" in f3.error
+    assert f4.status is Status.BAD_ROW and all(k in f4.error for k in ("alt_agl_m", "hfov_deg",
                                                                          "lat"))
 
 
@@ -329,4 +333,4 @@ def test_schema_agrees_with_reader_on_rows(tmp_path):
         write_rows(tmp_path / "f.csv", ["image", *cells], [["a.png", *cells.values()]])
         (fr,) = read_flight(tmp_path / "f.csv")
         obj = {"image": "a.png", **{k: float(v) for k, v in cells.items()}}
-        assert validator.is_valid(obj) == (fr.error is None), cells
+        assert validator.is_valid(obj) == (fr.status is None), cells

@@ -385,7 +385,9 @@ def test_unwritable_directory(tmp_path):
 
 
 def test_unwritable_directory_as_seen_by_os_access(tmp_path, monkeypatch):
-    monkeypatch.setattr(pk.os, "access", lambda p, mode: False)
+    import mapdb.outputs
+
+    monkeypatch.setattr(mapdb.outputs.os, "access", lambda p, mode: False)
     with pytest.raises(PackError, match=f"{tmp_path}.*not writable"):
         open_writer(tmp_path / "p.h5.partial")
 
@@ -404,7 +406,7 @@ def test_enospc_becomes_no_space_error(tmp_path, batches, monkeypatch, exc):
     monkeypatch.setattr(h5py.Dataset, "__setitem__", full)
     with pytest.raises(NoSpaceError) as e:
         w.append(batches[1])
-    assert str(part) in str(e.value) and "re-run the same command to resume" in str(e.value)
+    assert str(part) in str(e.value) and "run the same command again to resume" in str(e.value)
     assert w.committed == 5
     monkeypatch.undo()
     w.close()

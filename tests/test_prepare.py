@@ -241,7 +241,7 @@ def test_nearest_level_is_chosen_in_log_scale(gsd, level):
 
 
 def _prep(image: np.ndarray, center) -> Prepared:
-    return Prepared(image, np.ones(image.shape[:2], bool), 0.5, 0, 0.0, center)
+    return Prepared(image, np.ones(image.shape[:2], bool), 0.5, 0, 0.0, center, np.eye(3))
 
 
 def test_center_crop_inside():

@@ -125,8 +125,9 @@ def test_fixes_csv_columns_order_and_accuracy(scene, result):
     res, rows, out = result
     with open(out / "fixes.csv", newline="") as f:
         header = next(csv.reader(f))
-    assert header == ["image", "status", "lat", "lon", "x", "y", "crs", "yaw_deg", "inliers",
-                      "score", "tile", "ms_total"] == FIX_COLUMNS
+    assert header[:12] == ["image", "status", "lat", "lon", "x", "y", "crs", "yaw_deg", "inliers",
+                           "score", "tile", "ms_total"]  # the original columns keep their place
+    assert header == FIX_COLUMNS
     errors = _check_localized(rows, truth, min_ok=N_FRAMES - 1)
     print("errors (m):", errors)
     assert res.fixes_path == out / "fixes.csv" and len(res.fixes) == N_FRAMES
@@ -238,14 +239,14 @@ def test_a_yaw_offset_verified_once_is_tried_first(scene, tmp_path):
                      [{**r, "yaw_deg": str(float(r["yaw_deg"]) - 90.0)} for r in truth])
     frames = read_flight(off)
     loc = Localizer(pack)
-    assert loc._sweep_needed()
+    assert loc.yaw.sweep_needed("auto")
     fixes = [loc.localize(f) for f in frames]
     ok = [(asdict(fx), t) for fx, t in zip(fixes, truth) if fx.status == "ok"]
     assert len(ok) >= N_FRAMES - 1, [(fx.image, fx.status, fx.inliers) for fx in fixes]
     assert all(error_m(fx, t) < MAX_ERR_M for fx, t in ok)
-    assert yaw_diff(loc._yaw_offset, 90.0) < 10.0 and not loc._sweep_needed()
+    assert yaw_diff(loc.yaw.offset, 90.0) < 10.0 and not loc.yaw.sweep_needed("auto")
     loc.new_flight()  # the offset belonged to that flight
-    assert loc._yaw_offset is None and loc._sweep_needed()
+    assert loc.yaw.offset is None and loc.yaw.sweep_needed("auto")
     # without the sweep and before any verified offset, a 90 deg error is not found
     never = Localizer(pack, {"sweep": "never"})
     assert never.localize(frames[0]).status in ("no_match", "ambiguous")

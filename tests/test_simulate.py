@@ -193,7 +193,7 @@ def test_csv_reads_with_flightlog(make_geotiff, tmp_path):
     path = make_geotiff(size=(512, 512), res=0.5, origin=ORIGIN)
     csv_path = simulate(path, tmp_path / "f", n_frames=5, alt_m=50.0, size=(128, 96), seed=1)
     frames = read_flight(csv_path)
-    assert len(frames) == 5 and all(f.error is None for f in frames)
+    assert len(frames) == 5 and all(f.status is None for f in frames)
     with rasterio.open(path) as src:
         left, bottom, right, top = src.bounds
     for f in frames:

@@ -1,0 +1,324 @@
+"""`mapdb query`: localize every frame of a flight against a pack.
+
+Per frame, under each scale and yaw hypothesis (`hypotheses`):
+  1. prepare: resample the frame to the pack level's resolution and rotate it north-up;
+  2. retrieve: the top-k tiles (global descriptor via FAISS, dense re-rank; `retrieve`);
+  3. coarse: SASCM finds region B, where the frame centre lands in each tile (`mapdb.coarse`);
+  4. fine: keypoints of region A (frame centre) and region B matched, robust homography,
+     plausibility (`match`);
+  5. decide: the verification policy picks the fix or says why there is none (`verify`);
+  6. geometry: frame centre -> tile px -> working CRS -> WGS84.
+A frame that fails gets a `Status` and never stops the run; fixes.csv is written as the flight
+goes (`output`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from pprint import pformat
+from typing import Any, Mapping, Optional, Union
+
+import numpy as np
+
+from mapdb.errors import FrameError, MapdbError, PackError
+from mapdb.query.conf import QueryConf
+from mapdb.query.hypotheses import ScalePlan, YawHypothesis, YawMemory
+from mapdb.query.output import FIX_COLUMNS, STAGES, FixWriter, format_summary, write_fixes
+from mapdb.query.verify import Candidate, Policy
+from mapdb.types import Fix, Frame, Position, Status
+
+__all__ = ["FIX_COLUMNS", "STAGES", "Localizer", "QueryConf", "QueryResult", "format_summary",
+           "query", "write_fixes"]
+
+logger = logging.getLogger(__name__)
+ConfLike = Union[QueryConf, Mapping[str, Any], None]
+
+
+@dataclass
+class Timer:
+    ms: dict = field(default_factory=dict)
+
+    @contextmanager
+    def __call__(self, stage: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.ms[stage] = self.ms.get(stage, 0.0) + 1000 * (time.perf_counter() - t0)
+
+
+def _chw(hwc: np.ndarray):
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(np.asarray(hwc, np.float32).transpose(2, 0, 1)))
+
+
+class Localizer:
+    """The pack, the models and the caches; `localize(frame)` -> Fix. Frames are expected in
+    flight order (what a fix teaches carries to the next frame); `new_flight()` between flights."""
+
+    def __init__(self, pack_path: Path, conf: ConfLike = None, device: str = "cpu"):
+        from mapdb import extract
+        from mapdb.models import load_model
+        from mapdb.pack import Pack
+        from mapdb.query.cache import TileCache
+        from mapdb.query.match import Matcher
+        from mapdb.query.retrieve import Retriever
+
+        self.conf = c = QueryConf.coerce(conf)
+        self.pack = Pack(Path(pack_path))
+        m = self.pack.manifest
+        self.levels = list(m["levels"])
+        self.tile_px = int(m["tile_px"])
+        self.crs_name = m.get("crs", "")
+        backbone, info = extract.load_backbone(m["preset"], c.weights, device=device)
+        self._check_models(info)
+        self.matcher = Matcher(c, device)
+        self.head = load_model("sascm", weights=c.head, device=device) if c.head else None
+        self.tiles = TileCache(self.pack, c.tile_cache, c.dense_cache)
+        self.retriever = Retriever(self.pack, backbone, self.tiles, c, device)
+        self.policy = Policy(c)
+        self.yaw = YawMemory()
+        logger.debug("query conf\n%s", pformat(c.to_dict()))
+
+    def new_flight(self) -> None:
+        """Forget what the previous frames taught: the next frame starts a flight. The pack's
+        caches stay."""
+        self.yaw = YawMemory()
+
+    def observe(self, frame: Frame, fix: Fix) -> None:
+        """Learn from a fix of this flight (made now, or read back when a query resumes)."""
+        if fix.ok:
+            self.yaw.learn(frame.yaw_deg, fix.yaw_deg)
+
+    def _check_models(self, info: dict) -> None:
+        want = self.pack.manifest["models"]["backbone"]
+        for key in ("backbone", "weights_sha256", "global_dim", "dense_dim", "dense_stride"):
+            if want.get(key) != info.get(key):
+                raise PackError(
+                    f"{self.pack.path}: built with {want.get('backbone')} weights "
+                    f"{str(want.get('weights_sha256'))[:12]} but this mapdb loads {info.get('backbone')} "
+                    f"weights {str(info.get('weights_sha256'))[:12]} ({key} differs); rebuild the pack "
+                    f"or supply the weights it was built with")
+
+    # -- one frame ---------------------------------------------------------------------------
+    def localize(self, frame: Frame) -> Fix:
+        timer = Timer()
+        t0 = time.perf_counter()
+        try:
+            fix = self._localize(frame, timer)
+        except FrameError as exc:
+            fix = Fix(frame.name, exc.status, message=str(exc))
+        except (KeyboardInterrupt, MemoryError):
+            raise
+        except MapdbError as exc:  # e.g. a tile of a damaged pack: this frame, not the flight
+            fix = Fix(frame.name, Status.ERROR, message=str(exc))
+        except Exception as exc:  # one bad frame never stops a flight
+            logger.warning("%s: internal error %s: %s", frame.name, type(exc).__name__, exc,
+                           exc_info=logger.isEnabledFor(logging.DEBUG))
+            fix = Fix(frame.name, Status.ERROR, message=f"{type(exc).__name__}: {exc}")
+        fix.ms = {k: round(v, 1) for k, v in timer.ms.items()}
+        fix.ms_total = round(1000 * (time.perf_counter() - t0), 1)
+        self.observe(frame, fix)
+        return fix
+
+    def _localize(self, frame: Frame, timer: Timer) -> Fix:
+        from mapdb.query import hypotheses
+
+        if frame.status is not None:
+            raise FrameError(frame.status, frame.error or "")
+        c = self.conf
+        known = hypotheses.frame_gsd(frame, c) is not None
+        plans = hypotheses.scale_plans(frame, c, self.levels, self.tile_px, frame.width or 1) \
+            if known else None
+        with timer("load"):
+            image = self._load(frame, plans)
+        full_w = frame.width or image.shape[1]
+        if plans is None:
+            plans = hypotheses.scale_plans(frame, c, self.levels, self.tile_px, full_w)
+        decoded = image.shape[1] / full_w  # the decode may have shrunk the image
+        verified: list[Candidate] = []
+        for plan in plans:
+            for hyp in hypotheses.yaw_plan(frame.yaw_deg, c, self.yaw):
+                verified += self._try(image, plan.frame_gsd / decoded, plan, hyp, timer)
+                if self.policy.settled(self.policy.best(verified)):
+                    break
+            if self.policy.settled(self.policy.best(verified)):
+                break
+        d = self.policy.decide(verified)
+        if d.status is not Status.OK:
+            top = d.best
+            return Fix(frame.name, d.status, inliers=0 if top is None else top.inliers,
+                       score=0.0 if top is None else round(top.score, 3),
+                       tile=-1 if top is None else top.tile, message=d.message)
+        return self._fix(frame, d.best)
+
+    def _load(self, frame: Frame, plans: Optional[list[ScalePlan]]) -> np.ndarray:
+        from mapdb import flightlog
+
+        max_side = self.conf.decode_max_side
+        if max_side is None and plans and frame.width:
+            # decode just big enough for the finest fine-matching scale (fine_max_up x the pack
+            # level): a 4000 px photo then decodes at a reduced DCT scale, 2-4x faster
+            p = plans[0]
+            max_side = int(self.conf.fine_max_up * max(frame.width, frame.height or 0)
+                           * p.frame_gsd / self.levels[p.level])
+        return flightlog.load_image(frame, max_side=max_side)
+
+    def _try(self, image: np.ndarray, image_gsd: float, plan: ScalePlan, hyp: YawHypothesis,
+             timer: Timer) -> list[Candidate]:
+        """Prepare the frame under one hypothesis, retrieve and verify its candidates; returns
+        those that passed the geometric checks."""
+        from mapdb import prepare
+        from mapdb.query.match import fine_factor, in_box, keep_inside, subset
+
+        c = self.conf
+        with timer("prepare"):
+            prep = prepare.prepare(image, image_gsd, plan.level, self.levels[plan.level], hyp.yaw)
+        with timer("retrieve"):
+            q = self.retriever.describe(prep)
+            cands = self.retriever.search(q, prep.level, hyp.top_k)
+        with timer("rerank"):
+            cands = self.retriever.rerank(q, cands)[:hyp.top_k]
+        if not cands:
+            return []
+        if c.retrieval_only:  # ablation: the retrieved tile's centre is the fix
+            top = cands[0]
+            top.center_px = (self.tile_px / 2.0, self.tile_px / 2.0)
+            top.xy = self._world(top.tile, top.center_px)
+            top.score, top.factor = top.retrieval, hyp.factor
+            return [top]
+        f = fine_factor(c, min(image.shape[:2]), image_gsd, prep.gsd)
+        with timer("fine"):
+            prep_f = prep if f == 1 else prepare.prepare(image, image_gsd, prep.level, prep.gsd / f,
+                                                         prep.yaw_deg)
+            ox, oy, side = q.box  # region A: the frame's central region, at the fine scale
+            fr = self.matcher.detect(prep_f.image, region=tuple(v * f for v in (
+                ox, oy, ox + side, oy + side)))
+            fr = keep_inside(fr, prep_f.mask)
+        if len(fr["keypoints"]) < 4:
+            return []
+        out: list[Candidate] = []
+        for cand in cands:
+            with timer("coarse"):
+                box = self._region_b(q, prep, cand, out)
+            if box is None:
+                continue
+            with timer("tile"):
+                tall = self.tiles.fine(cand.tile, f, self.matcher.detect_tile)
+            with timer("fine"):
+                tf = subset(tall, in_box(tall["keypoints"], tuple(v * f for v in box)))
+                size_b = (int(self.tile_px * f),) * 2
+                m = self.matcher.verify(fr, tf, prep_f.image.shape[1::-1], size_b, prep_f.center,
+                                        f, self.tile_px, plan.scale_range)
+            if m is not None:
+                out.append(self._verified(cand, m, prep_f, hyp, plan))
+        return out
+
+    def _region_b(self, q, prep, cand: Candidate, verified: list[Candidate]):
+        """Where in the tile to look (x0, y0, x1, y1 tile px): around SASCM's estimate of where
+        the frame centre lands, or the whole tile; None when that place is already verified."""
+        from mapdb import coarse
+
+        whole = (0.0, 0.0, float(self.tile_px), float(self.tile_px))
+        if self.conf.coarse != "sascm":
+            return whole
+        s = self.retriever.stride
+        tdense = self.tiles.dense(cand.tile).astype(np.float32)
+        cm = coarse.coarse_match(_chw(q.dense), _chw(tdense), head=self.head)
+        if cm.get("center_b") is None or cm.get("support", 0) <= 0:
+            return whole
+        r, col = cm["center_b"]
+        ox, oy, side = q.box
+        # centre of the frame crop's cell grid -> where the frame centre lands
+        cy = (r + 0.5) * s + (prep.center[1] - oy - q.dense.shape[0] * s / 2)
+        cx = (col + 0.5) * s + (prep.center[0] - ox - q.dense.shape[1] * s / 2)
+        if self.policy.seen(self._world(cand.tile, (cx, cy)), verified):
+            return None
+        half = side * self.conf.region_margin / 2 + 2 * s
+        return (cx - half, cy - half, cx + half, cy + half)
+
+    def _verified(self, cand: Candidate, m, prep_f, hyp: YawHypothesis,
+                  plan: ScalePlan) -> Candidate:
+        from mapdb import localize
+
+        cand.inliers, cand.match, cand.center_px = m.inliers, m, m.center_px
+        cand.xy = self._world(cand.tile, m.center_px)
+        cand.yaw = localize.estimated_yaw(prep_f.yaw_deg, m.h, prep_f.center)
+        cand.score = m.inliers + cand.retrieval  # inliers dominate; retrieval breaks ties
+        cand.factor, cand.prep, cand.level = hyp.factor, prep_f, plan.level
+        return cand
+
+    def _world(self, tile: int, px) -> tuple[float, float]:
+        from mapdb import localize
+
+        return localize.tile_to_world(self.pack.spec(tile).transform, px)
+
+    def _fix(self, frame: Frame, cand: Candidate) -> Fix:
+        from mapdb import geo
+
+        x, y = cand.xy
+        lon, lat = (float(v[0]) for v in geo.to_lonlat([x], [y], self.pack.crs))
+        return Fix(frame.name, Status.OK, lat=lat, lon=lon, x=x, y=y, crs=self.crs_name,
+                   yaw_deg=None if cand.yaw is None else round(cand.yaw, 1), inliers=cand.inliers,
+                   score=round(cand.score, 3), tile=cand.tile, ground_lat=lat, ground_lon=lon,
+                   position=Position.CENTRE)
+
+
+# -- the pipeline -------------------------------------------------------------------------------
+@dataclass
+class QueryResult:
+    fixes: list[Fix]  # every row of fixes.csv (resumed rows included)
+    fixes_path: Path
+    seconds: float
+    frames_run: int  # frames localized by this run
+
+
+def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path] = None,
+          kml: Optional[Path] = None, conf: ConfLike = None, profile: bool = False,
+          threads: Optional[int] = None, device: str = "cpu", overwrite: bool = False,
+          resume: bool = False, progress: bool = True) -> QueryResult:
+    """Localize every frame of `flight` against `pack`; fixes.csv is written as the flight goes
+    (`resume`: keep its rows and continue after them); GeoJSON / KML at the end."""
+    from mapdb import extract, flightlog
+    from mapdb.outputs import check_outputs
+    from mapdb.query.output import write_tracks
+
+    conf = QueryConf.coerce(conf)  # a bad setting fails here, before any work
+    fixes_path = Path(fixes_path)
+    check_outputs({"-o": fixes_path, "--geojson": geojson, "--kml": kml}, [Path(pack), Path(flight)],
+                  overwrite=overwrite, keep=["-o"] if resume else [])
+    extract.set_threads(threads)
+    frames = flightlog.read_flight(Path(flight))
+    loc = Localizer(pack, conf, device=device)
+    t0 = time.perf_counter()
+    run = 0
+    with FixWriter(fixes_path, profile, resume=resume) as writer:
+        if writer.done:
+            logger.info("%s: resuming after %d frames", fixes_path, len(writer.done))
+        done = {f.image: f for f in writer.rows}
+        try:
+            for frame in _progress(frames, progress):
+                if frame.name in done:
+                    loc.observe(frame, done[frame.name])
+                    continue
+                fix = loc.localize(frame)
+                if not fix.ok:
+                    logger.info("%s: %s %s", frame.name, fix.status, fix.message)
+                writer.write(fix)
+                run += 1
+        finally:  # interrupted too: the tracks hold every fix made so far
+            write_tracks(writer.rows, geojson, kml)
+    return QueryResult(writer.rows, fixes_path, time.perf_counter() - t0, run)
+
+
+def _progress(frames: list, enabled: bool):
+    if not enabled or not logging.getLogger("mapdb").isEnabledFor(logging.INFO):
+        return frames
+    from tqdm import tqdm
+
+    return tqdm(frames, unit="frame", desc="query", leave=False)

@@ -1,0 +1,74 @@
+"""The pack's tiles as the query needs them, each made once and kept while it is used.
+
+Consecutive frames of a flight revisit the same tiles, so their decoded imagery, their dense
+coarse features and their fine keypoints (per matching scale) are kept in least-recently-used
+caches of bounded size.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from typing import Any, Callable, Hashable
+
+import numpy as np
+
+
+class LRU:
+    """A bounded mapping that forgets the least recently used entry first."""
+
+    def __init__(self, maxsize: int) -> None:
+        if maxsize < 1:
+            raise ValueError(f"LRU size must be >= 1, got {maxsize}")
+        self.maxsize = int(maxsize)
+        self._d: OrderedDict = OrderedDict()
+        self.hits = self.misses = 0
+
+    def get(self, key: Hashable, make: Callable[[], Any]) -> Any:
+        """The cached value of `key`, made by `make()` on a miss."""
+        if key in self._d:
+            self._d.move_to_end(key)
+            self.hits += 1
+            return self._d[key]
+        self.misses += 1
+        value = make()
+        self._d[key] = value
+        if len(self._d) > self.maxsize:
+            self._d.popitem(last=False)
+        return value
+
+    def __len__(self) -> int:
+        return len(self._d)
+
+    def __contains__(self, key: Hashable) -> bool:
+        return key in self._d
+
+
+class TileCache:
+    """Decoded tiles, dense features and fine keypoints of one pack.
+
+    `fine(tile, f, detect)` computes keypoints with `detect(image, mask, f)` (the matcher's
+    job) once per (tile, scale).
+    """
+
+    def __init__(self, pack, tiles: int = 64, dense: int = 1024) -> None:
+        self.pack = pack
+        self._images = LRU(tiles)
+        self._dense = LRU(dense)
+        self._fine = LRU(tiles)
+
+    def image(self, tile: int):
+        """`mapdb.types.Tile` with decoded RGB pixels and mask."""
+        return self._images.get(tile, lambda: self.pack.tile(tile))
+
+    def dense(self, tile: int) -> np.ndarray:
+        """(h, w, C) float16 dense coarse features."""
+        return self._dense.get(tile, lambda: self.pack.dense([tile])[0].astype(np.float16))
+
+    def fine(self, tile: int, f: float, detect: Callable[[np.ndarray, np.ndarray, float], dict]
+             ) -> dict:
+        """Fine keypoints of the whole tile upsampled by f (keypoints in tile px x f)."""
+        def make() -> dict:
+            t = self.image(tile)
+            return detect(t.array, t.mask, f)
+
+        return self._fine.get((tile, f), make)

@@ -1,0 +1,83 @@
+"""The query's configuration: one frozen record, validated once at start (`QueryConf.from_dict`).
+
+Unknown keys, values of the wrong type, choices that are not offered and numbers out of range are
+refused with one line naming the key and what it accepts; the `fine` sub-record is checked at the
+same time, not per frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+from mapdb.config import Conf, option
+from mapdb.fine import FineConf
+
+
+@dataclass(frozen=True)
+class QueryConf(Conf):
+    _name = "query conf"
+
+    # retrieval
+    top_k: int = option(5, "candidates verified per yaw hypothesis (1 = the paper's top-1)", min=1)
+    rerank: str = option("dense", "'dense': re-rank the global top-rerank_m by region-level dense "
+                         "similarity; 'none': global descriptor only", choices=("dense", "none"))
+    rerank_m: int = option(32, "global candidates re-ranked", min=1)
+    retrieval_only: bool = option(False, "ablation: report the retrieved tile's centre, no matching")
+    # coarse and fine matching
+    coarse: str = option("sascm", "'sascm' or 'none' (fine matching over the whole retrieved "
+                         "tile)", choices=("sascm", "none"))
+    head: Optional[Path] = option(None, "trained SASCM 4D-conv head weights; None = "
+                                  "training-free SoftMNN")
+    matcher: str = option("xfeat", "fine matcher: 'xfeat' (mutual NN), 'lighterglue', or 'sift' "
+                          "(the classical baseline)", choices=("xfeat", "lighterglue", "sift"))
+    fine: FineConf = option(FineConf(), "mapdb.fine options (keypoints, RANSAC)")
+    region_margin: float = option(1.5, "region B side = region A side x margin (+ 2 coarse cells)",
+                                  min=1)
+    fine_min_px: int = option(320, "upsample regions A/B until the frame's short side has this "
+                              "many px", min=32)
+    fine_max_up: float = option(4.0, "... by at most this factor", min=1)
+    fine_tile_max_kp: int = option(8192, "keypoints of an upsampled tile (fine top_k x f^2, "
+                                   "capped)", min=1)
+    # verification policy
+    min_inliers: int = option(15, "inliers for an 'ok' fix", min=4)
+    distinct_ratio: float = option(0.7, "'ambiguous' when another place has more than this "
+                                   "fraction of the best's evidence", min=0, max=1,
+                                   min_open=True)
+    distinct_m: float = option(15.0, "'another place': a verified position farther than this "
+                               "from the best, metres", min=0, min_open=True)
+    accept_inliers: int = option(40, "stop trying hypotheses once a fix is this well verified",
+                                 min=1)
+    scale_tol: float = option(1.6, "accepted homography scale range when the frame's gsd is "
+                              "known", min=1, min_open=True)
+    max_aniso: float = option(2.0, "accepted homography anisotropy (shear) at the frame centre",
+                              min=1)
+    max_rot_deg: float = option(30.0, "accepted residual rotation (at least half the sweep step "
+                                "+ 7.5)", min=0, max=180, min_open=True)
+    # yaw hypotheses
+    rotations: int = option(8, "yaw sweep size (the prior, its opposite, then 360/rotations "
+                            "steps)", min=1, max=72)
+    sweep: str = option("auto", "with a logged yaw: 'auto' sweeps until a fix verified the log's "
+                        "offset, then only the likely hypotheses; 'always'; 'never' (prior and "
+                        "opposite only)", choices=("auto", "always", "never"))
+    yaw_tol_deg: float = option(10.0, "hypotheses closer than this to an earlier one are not "
+                                "tried again", min=0, max=90, min_open=True)
+    sweep_factor: float = option(2.0, "with a logged yaw, swept hypotheses need this x "
+                                 "min_inliers", min=1)
+    sweep_top_k: int = option(2, "... and verify only this many candidates", min=1)
+    # frame
+    gsd: Optional[float] = option(None, "frame ground resolution override, m/px", min=0,
+                                  min_open=True)
+    decode_max_side: Optional[int] = option(None, "decode photos at most this big (None: what "
+                                            "the pack level needs)", min=64)
+    weights: Optional[Path] = option(None, "backbone weights file for presets the user supplies")
+    # caches
+    tile_cache: int = option(64, "decoded tiles (and their fine features) kept in memory", min=1)
+    dense_cache: int = option(1024, "tiles' dense features kept in memory (float16, ~128 KB "
+                              "each)", min=1)
+
+    @property
+    def min_verified(self) -> int:
+        """Inliers an 'ok' fix needs (none for the retrieval-only ablation)."""
+        return 0 if self.retrieval_only else self.min_inliers

@@ -1,0 +1,131 @@
+"""Fine matching for the query: keypoints of the frame's region A and of a tile's region B,
+matched by the configured matcher (XFeat mutual NN, LighterGlue, or the SIFT baseline), a robust
+homography, and the checks that make it a plausible view of the map.
+
+Frame and tile are matched at a common finer scale f when the frame is sharper than the pack
+(`fine_factor`): XFeat describes 8x8-pixel cells and a frame only ~100 px across at the pack's
+resolution has too few of them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import cv2
+import numpy as np
+
+from mapdb import fine, localize, sift
+from mapdb.query.conf import QueryConf
+
+Box = tuple[float, float, float, float]  # (x0, y0, x1, y1) px, x1/y1 exclusive
+
+
+@dataclass(frozen=True)
+class Match:
+    """A verified homography between a prepared frame (at scale f) and a tile (at scale f)."""
+
+    h: np.ndarray  # (3, 3) prepared-frame px x f -> tile px x f
+    inliers: int
+    frame_kp: np.ndarray  # (n, 2) inlier keypoints, prepared-frame px x f (OpenCV centres)
+    tile_kp: np.ndarray  # (n, 2) inlier keypoints, tile px x f
+    center_px: tuple[float, float]  # the frame centre in tile px (scale 1)
+
+
+def fine_factor(conf: QueryConf, image_short_px: float, image_gsd: float, prep_gsd: float) -> float:
+    """Upsampling of frame and tile regions for fine matching: so the frame's own short side
+    (not the rotated canvas: 45 degrees would halve it) reaches `fine_min_px`, never finer than
+    the frame's own pixels, in quarter-octave steps so tile features serve many frames."""
+    short = image_short_px * image_gsd / prep_gsd
+    f = min(conf.fine_max_up, max(1.0, conf.fine_min_px / max(short, 1)), prep_gsd / image_gsd)
+    return float(2 ** (math.floor(4 * math.log2(max(f, 1.0)) + 1e-9) / 4))
+
+
+def keep_inside(feats: dict, mask: np.ndarray) -> dict:
+    """Keypoints on valid pixels of `mask` only."""
+    kp = feats["keypoints"]
+    if len(kp) == 0:
+        return feats
+    r = np.clip(kp[:, 1].astype(int), 0, mask.shape[0] - 1)
+    col = np.clip(kp[:, 0].astype(int), 0, mask.shape[1] - 1)
+    return subset(feats, mask[r, col])
+
+
+def subset(feats: dict, keep: np.ndarray) -> dict:
+    return {k: v[keep] for k, v in feats.items()}
+
+
+def in_box(kp: np.ndarray, box: Box) -> np.ndarray:
+    if len(kp) == 0:
+        return np.zeros(0, bool)
+    x0, y0, x1, y1 = box
+    return (kp[:, 0] >= x0) & (kp[:, 0] < x1) & (kp[:, 1] >= y0) & (kp[:, 1] < y1)
+
+
+class Matcher:
+    """The configured fine matcher; its networks are loaded once."""
+
+    def __init__(self, conf: QueryConf, device: str = "cpu") -> None:
+        from mapdb.models import load_model
+
+        self.conf = conf
+        self.kind = conf.matcher
+        self.model = None if self.kind == "sift" else load_model("xfeat", device=device)
+        self.glue = load_model("lighterglue", device=device) if self.kind == "lighterglue" else None
+
+    def detect(self, image: np.ndarray, region: Optional[Box] = None,
+               top_k: Optional[int] = None) -> dict:
+        if self.kind == "sift":
+            conf = {} if top_k is None else {"max_keypoints": top_k}
+            return sift.detect(image, conf, region=region)
+        c = self.conf.fine if top_k is None else self.conf.fine.replace(top_k=top_k)
+        return fine.detect(self.model, image, c, region=region)
+
+    def detect_tile(self, image: np.ndarray, mask: np.ndarray, f: float) -> dict:
+        """Keypoints of a whole tile upsampled by f (tile px x f), on valid pixels only. An
+        upsampled tile keeps the keypoint density of an unscaled one, capped (the frame keeps
+        top_k: denser frame keypoints cost f^4 in matching for little gain)."""
+        if f != 1:
+            image = cv2.resize(image, None, fx=f, fy=f, interpolation=cv2.INTER_CUBIC)
+            mask = cv2.resize(mask.astype(np.uint8), (image.shape[1], image.shape[0]),
+                              interpolation=cv2.INTER_NEAREST) > 0
+        if self.kind == "sift":  # the classical baseline keeps its own density, uncapped
+            top_k = int(sift.default_conf["max_keypoints"] * f * f)
+        else:
+            top_k = int(min(self.conf.fine_tile_max_kp, self.conf.fine.top_k * f * f))
+        return keep_inside(self.detect(image, top_k=top_k), mask)
+
+    def pairs(self, fa: dict, fb: dict, size_a, size_b) -> np.ndarray:
+        """(K, 2) index pairs (in fa, in fb)."""
+        if self.kind == "sift":
+            return sift.match(fa["descriptors"], fb["descriptors"])
+        if self.kind == "lighterglue":
+            from mapdb.models import lighterglue
+
+            pairs, _ = lighterglue.match(self.glue, fa["keypoints"], fa["descriptors"], size_a,
+                                         fb["keypoints"], fb["descriptors"], size_b)
+            return pairs
+        return fine.mutual_nn(fa["descriptors"], fb["descriptors"], self.conf.fine.min_cossim)
+
+    def verify(self, fr: dict, tf: dict, frame_size, tile_size, center: tuple[float, float],
+               f: float, tile_px: int, scale_range: tuple[float, float]) -> Optional[Match]:
+        """Match frame keypoints `fr` to tile keypoints `tf` (both at scale f) and check the
+        homography: plausible for a nadir frame at about the pack's scale and the hypothesised
+        heading, and the frame centre (`center`, prepared px x f) landing on the tile."""
+        c = self.conf
+        if len(tf["keypoints"]) < 4 or len(fr["keypoints"]) < 4:
+            return None
+        pairs = self.pairs(fr, tf, frame_size, tile_size)
+        if len(pairs) < 4:
+            return None
+        k0 = fr["keypoints"][pairs[:, 0]]
+        k1 = tf["keypoints"][pairs[:, 1]]
+        h, inl = fine.estimate_homography(k0, k1, c.fine)
+        max_rot = max(c.max_rot_deg, 180.0 / c.rotations + 7.5)
+        if not localize.plausible(h, center, scale_range, c.max_aniso, max_rot):
+            return None
+        cx, cy = localize.project(h, center) / f
+        if not (0 <= cx <= tile_px and 0 <= cy <= tile_px):
+            return None  # the frame centre must land on the verified tile
+        return Match(h, int(inl.sum()), k0[inl], k1[inl], (float(cx), float(cy)))

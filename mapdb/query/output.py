@@ -1,0 +1,221 @@
+"""What a query writes: fixes.csv (streamed, resumable), GeoJSON / KML / GPX tracks, a summary.
+
+fixes.csv (`schemas/fixes.schema.json`) is written as the flight goes: the header first, then
+one row per frame, flushed, so an interrupted query keeps every fix it made and `--resume`
+continues after the last complete row. Tracks are written whole, atomically (beside, then
+renamed), from every row, at the end or on interruption.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+from pathlib import Path
+from typing import Iterable, Optional
+from xml.sax.saxutils import escape
+
+import numpy as np
+
+from mapdb.errors import InputError
+from mapdb.types import Fix, Position, Status
+
+FIX_COLUMNS = ["image", "status", "lat", "lon", "x", "y", "crs", "yaw_deg", "inliers", "score",
+               "tile", "ms_total", "alt_m", "roll_deg", "pitch_deg", "ground_lat", "ground_lon",
+               "position", "sigma_e_m", "sigma_n_m", "cov_en_m2", "confidence"]
+STAGES = ["load", "prepare", "retrieve", "rerank", "coarse", "tile", "fine", "pose"]
+_DEG = "{:.8f}"
+
+
+def columns(profile: bool) -> list[str]:
+    return FIX_COLUMNS + ([f"ms_{s}" for s in STAGES] if profile else [])
+
+
+def _num(v, fmt: str = "{}") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return ""
+    return fmt.format(v)
+
+
+def fix_row(fx: Fix, profile: bool = False) -> list[str]:
+    """One fixes.csv row. Positions are written whenever the fix has one (an `ok` fix, or an
+    `inconsistent` one kept for inspection)."""
+    has = fx.lat is not None
+    row = [fx.image, fx.status.value, _num(fx.lat, _DEG), _num(fx.lon, _DEG),
+           _num(fx.x, "{:.3f}"), _num(fx.y, "{:.3f}"), (fx.crs or "") if has else "",
+           _num(fx.yaw_deg), str(fx.inliers), _num(fx.score), str(fx.tile), _num(fx.ms_total),
+           _num(fx.alt_m, "{:.2f}"), _num(fx.roll_deg, "{:.2f}"), _num(fx.pitch_deg, "{:.2f}"),
+           _num(fx.ground_lat, _DEG), _num(fx.ground_lon, _DEG),
+           fx.position.value if fx.position is not None else "",
+           _num(fx.sigma_e_m, "{:.2f}"), _num(fx.sigma_n_m, "{:.2f}"),
+           _num(fx.cov_en_m2, "{:.3f}"), _num(fx.confidence, "{:.3f}")]
+    if profile:
+        row += [str(round(fx.ms.get(s, 0.0), 1)) for s in STAGES]
+    return row
+
+
+def _float(text: str) -> Optional[float]:
+    return float(text) if text.strip() else None
+
+
+def parse_fix(row: dict) -> Fix:
+    """A Fix back from a fixes.csv row (resume); stage timings are not kept."""
+    try:
+        pos = row.get("position") or ""
+        return Fix(
+            row["image"], Status(row["status"]), lat=_float(row["lat"]), lon=_float(row["lon"]),
+            x=_float(row["x"]), y=_float(row["y"]), crs=row["crs"] or None,
+            yaw_deg=_float(row["yaw_deg"]), inliers=int(row["inliers"] or 0),
+            score=float(row["score"] or 0), tile=int(row["tile"] or -1),
+            ms_total=float(row["ms_total"] or 0), alt_m=_float(row["alt_m"]),
+            roll_deg=_float(row["roll_deg"]), pitch_deg=_float(row["pitch_deg"]),
+            ground_lat=_float(row["ground_lat"]), ground_lon=_float(row["ground_lon"]),
+            position=Position(pos) if pos else None, sigma_e_m=_float(row["sigma_e_m"]),
+            sigma_n_m=_float(row["sigma_n_m"]), cov_en_m2=_float(row["cov_en_m2"]),
+            confidence=_float(row["confidence"]))
+    except (KeyError, ValueError) as exc:
+        raise InputError(f"bad fixes.csv row {row.get('image')!r} ({exc})") from None
+
+
+class FixWriter:
+    """fixes.csv as the flight goes. With `resume`, the rows already in the file are kept (a
+    torn last line from a kill is dropped) and `done` names their frames."""
+
+    def __init__(self, path: Path, profile: bool = False, resume: bool = False) -> None:
+        self.path = Path(path)
+        self.profile = profile
+        self.rows: list[Fix] = []
+        if resume and self.path.is_file() and self.path.stat().st_size > 0:
+            self.rows = self._read_existing()
+            self._f = open(self.path, "a", newline="", encoding="utf-8")
+        else:
+            self._f = open(self.path, "w", newline="", encoding="utf-8")
+            self._write(columns(profile))
+        self.done = {f.image for f in self.rows}
+
+    def _read_existing(self) -> list[Fix]:
+        data = self.path.read_bytes()
+        if not data.endswith(b"\n"):  # a row cut by a kill: drop it, redo that frame
+            data = data[:data.rfind(b"\n") + 1]
+            with open(self.path, "r+b") as f:
+                f.truncate(len(data))
+        reader = csv.DictReader(io.StringIO(data.decode("utf-8")))
+        if reader.fieldnames != columns(self.profile):
+            raise InputError(f"{self.path}: written with other columns than this query writes "
+                             f"(with{'out' if not self.profile else ''} --profile?); resume "
+                             "with the same options or start over with --overwrite")
+        return [parse_fix(r) for r in reader]
+
+    def _write(self, cells: list[str]) -> None:
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerow(cells)
+        self._f.write(buf.getvalue())
+        self._f.flush()
+
+    def write(self, fix: Fix) -> None:
+        self._write(fix_row(fix, self.profile))
+        self.rows.append(fix)
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.flush()
+            os.fsync(self._f.fileno())
+            self._f.close()
+
+    def __enter__(self) -> "FixWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def write_fixes(fixes: Iterable[Fix], path: Path, profile: bool = False) -> None:
+    """fixes.csv of a whole list of fixes, atomically (written beside, then renamed)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with FixWriter(tmp, profile) as w:
+        for fx in fixes:
+            w.write(fx)
+    tmp.replace(path)
+
+
+# -- tracks ----------------------------------------------------------------------------------
+def _atomic_write(path: Path, text: str) -> None:
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(path)
+
+
+def _props(f: Fix) -> dict:
+    keys = ("yaw_deg", "inliers", "score", "tile", "x", "y", "crs", "ms_total", "alt_m",
+            "roll_deg", "pitch_deg", "ground_lat", "ground_lon", "sigma_e_m", "sigma_n_m",
+            "cov_en_m2", "confidence")
+    out = {"image": f.image, "status": f.status.value,
+           "position": f.position.value if f.position is not None else None}
+    out.update({k: getattr(f, k) for k in keys})
+    return out
+
+
+def geojson(fixes: list[Fix]) -> dict:
+    """A Point per ok fix (properties: the fixes.csv columns) and the track LineString."""
+    ok = [f for f in fixes if f.ok]
+    features = [{"type": "Feature", "geometry": {"type": "Point", "coordinates": [f.lon, f.lat]},
+                 "properties": _props(f)} for f in ok]
+    if len(ok) >= 2:
+        features.append({"type": "Feature", "properties": {"name": "track", "frames": len(ok)},
+                         "geometry": {"type": "LineString",
+                                      "coordinates": [[f.lon, f.lat] for f in ok]}})
+    return {"type": "FeatureCollection", "features": features}
+
+
+def write_geojson(fixes: list[Fix], path: Path) -> None:
+    _atomic_write(path, json.dumps(geojson(fixes), indent=1))
+
+
+def write_kml(fixes: list[Fix], path: Path) -> None:
+    ok = [f for f in fixes if f.ok]
+    marks = "\n".join(
+        f"<Placemark><name>{escape(f.image)}</name><description>inliers {f.inliers}</description>"
+        f"<Point><coordinates>{f.lon:.8f},{f.lat:.8f},0</coordinates></Point></Placemark>" for f in ok)
+    line = ""
+    if len(ok) >= 2:
+        coords = " ".join(f"{f.lon:.8f},{f.lat:.8f},0" for f in ok)
+        line = (f"<Placemark><name>track</name><LineString><tessellate>1</tessellate>"
+                f"<coordinates>{coords}</coordinates></LineString></Placemark>")
+    _atomic_write(path, '<?xml version="1.0" encoding="UTF-8"?>\n'
+                  '<kml xmlns="http://www.opengis.net/kml/2.2"><Document><name>mapdb track</name>\n'
+                  f"{marks}\n{line}\n</Document></kml>\n")
+
+
+def write_tracks(fixes: list[Fix], geojson_path: Optional[Path] = None,
+                 kml_path: Optional[Path] = None) -> None:
+    if geojson_path is not None:
+        write_geojson(fixes, geojson_path)
+    if kml_path is not None:
+        write_kml(fixes, kml_path)
+
+
+# -- summary ---------------------------------------------------------------------------------
+def format_summary(result, profile: bool = False) -> str:
+    """A few lines for the terminal from a `QueryResult`: how many frames were localized, how
+    fast (frames this run localized), what failed, and the mean stage times with `profile`."""
+    fixes, seconds = result.fixes, result.seconds
+    n_ok = sum(f.ok for f in fixes)
+    lines = [f"{result.fixes_path}: {n_ok}/{len(fixes)} frames localized in {seconds:.1f} s "
+             f"({result.frames_run / max(seconds, 1e-9):.2f} frames/s)"]
+    bad: dict = {}
+    for f in fixes:
+        if not f.ok:
+            bad[f.status.value] = bad.get(f.status.value, 0) + 1
+    if bad:
+        lines.append("not localized: " + ", ".join(f"{k} {v}" for k, v in sorted(bad.items())))
+    timed = [f for f in fixes if f.ms]
+    if profile and timed:
+        per = {s: np.mean([f.ms.get(s, 0.0) for f in timed]) for s in STAGES}
+        total = np.mean([f.ms_total for f in timed])
+        lines.append("mean ms/frame: " + ", ".join(f"{s} {v:.0f}" for s, v in per.items())
+                     + f", total {total:.0f}")
+    return "\n".join(lines)

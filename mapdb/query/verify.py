@@ -1,0 +1,98 @@
+"""The verification policy: which verified candidate is the fix, and when there is none.
+
+Pure decisions over `Candidate` records (no models, no pack): a candidate counts when its
+inliers reach its own bar (`min_inliers` x `factor`: a swept yaw hypothesis, one try among
+many, must be better verified); the best by score wins; it is refused as AMBIGUOUS when another
+place (farther than `distinct_m`) has almost as much evidence; NO_MATCH when nothing passes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+
+from mapdb.query.conf import QueryConf
+from mapdb.types import Status
+
+
+@dataclass
+class Candidate:
+    """A retrieved tile and, once verified, where it puts the frame."""
+
+    tile: int
+    retrieval: float  # similarity of the retrieval stage (global or dense re-rank)
+    inliers: int = 0
+    score: float = 0.0
+    factor: float = 1.0  # its inlier bar is min_inliers x this
+    yaw: Optional[float] = None  # estimated heading of the image top (grid north)
+    center_px: Optional[tuple[float, float]] = None  # frame centre in tile px
+    xy: Optional[tuple[float, float]] = None  # frame centre in the working CRS
+    match: object = None  # the `match.Match` that verified it
+    prep: object = None  # the `prepare.Prepared` hypothesis it was verified under
+    level: int = 0
+
+    @property
+    def evidence(self) -> float:
+        """Inliers in units of its own bar: a fix from a try among many counts for less."""
+        return self.inliers / self.factor
+
+
+@dataclass(frozen=True)
+class Decision:
+    status: Status
+    best: Optional[Candidate] = None
+    rival: Optional[Candidate] = None
+    message: str = ""
+
+
+def distance(a: Sequence[float], b: Sequence[float]) -> float:
+    return float(np.hypot(a[0] - b[0], a[1] - b[1]))
+
+
+class Policy:
+    def __init__(self, conf: QueryConf) -> None:
+        self.conf = conf
+
+    def passes(self, cand: Candidate) -> bool:
+        return cand.inliers >= self.conf.min_verified * cand.factor
+
+    def settled(self, best: Optional[Candidate]) -> bool:
+        """Stop trying hypotheses: the best is verified well enough."""
+        return best is not None and (best.inliers >= self.conf.accept_inliers
+                                     or self.conf.retrieval_only)
+
+    def best(self, verified: Sequence[Candidate]) -> Optional[Candidate]:
+        """The highest-scoring candidate that reaches its bar."""
+        ok = [v for v in verified if self.passes(v)]
+        return max(ok, key=lambda v: v.score, default=None)
+
+    def seen(self, xy: Sequence[float], verified: Sequence[Candidate]) -> bool:
+        """Overlapping tiles show the same ground: a candidate whose coarse match puts the frame
+        where an earlier one already verified it well adds nothing (not even a rival)."""
+        return any(v.inliers >= self.conf.accept_inliers and v.xy is not None
+                   and distance(v.xy, xy) <= self.conf.distinct_m for v in verified)
+
+    def rival(self, best: Candidate, verified: Sequence[Candidate]) -> Optional[Candidate]:
+        """The best-verified candidate that puts the frame somewhere else."""
+        if self.conf.retrieval_only or best.xy is None:
+            return None
+        others = [v for v in verified if v is not best and v.xy is not None
+                  and distance(v.xy, best.xy) > self.conf.distinct_m]
+        return max(others, key=lambda v: v.evidence, default=None)
+
+    def decide(self, verified: Sequence[Candidate]) -> Decision:
+        best = self.best(verified)
+        if best is None:
+            top = max(verified, key=lambda v: v.inliers, default=None)
+            n = 0 if top is None else top.inliers
+            return Decision(Status.NO_MATCH, top,
+                            message=f"best candidate has {n} plausible inliers, not enough")
+        rival = self.rival(best, verified)
+        if rival is not None and rival.evidence > self.conf.distinct_ratio * best.evidence:
+            # Two places explain the frame about equally well: a guess, not a fix.
+            return Decision(Status.AMBIGUOUS, best, rival,
+                            f"{best.inliers} inliers at tile {best.tile} but {rival.inliers} at "
+                            f"tile {rival.tile}, elsewhere")
+        return Decision(Status.OK, best, rival)
