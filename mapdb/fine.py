@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from mapdb.config import Conf, option
 from mapdb.errors import InputError
 from mapdb.localize import project
+from mapdb.models.pooling import pad_to_multiple
 
 logger = logging.getLogger(__name__)
 
@@ -177,15 +178,6 @@ def _to_tensor(image: Image) -> torch.Tensor:
     raise InputError(f"unsupported image type {type(image).__name__}")
 
 
-def _pad32(x: torch.Tensor) -> torch.Tensor:
-    h, w = x.shape[-2:]
-    ph, pw = (-h) % 32, (-w) % 32
-    if ph == 0 and pw == 0:
-        return x
-    mode = "reflect" if ph < h and pw < w else "replicate"
-    return F.pad(x, (0, pw, 0, ph), mode=mode)
-
-
 def _grow32(lo: int, hi: int, size: int) -> Tuple[int, int]:
     """Grow [lo, hi) to a multiple of 32 using real image pixels where there are some."""
     n = min(size, hi - lo + (-(hi - lo)) % 32)
@@ -218,7 +210,7 @@ def detect(model: torch.nn.Module, image: Image, conf: ConfLike = None,
     cy0, cy1 = _grow32(ry0, ry1, h)
     crop = x[..., cy0:cy1, cx0:cx1]
     dev = _model_device(model)
-    feats, logits, rel = model(_pad32(crop).to(dev))
+    feats, logits, rel = model(pad_to_multiple(crop, 32).to(dev))
     out = detect_from_outputs(feats, logits, rel, (cy1 - cy0, cx1 - cx0), conf,
                               region=(rx0 - cx0, ry0 - cy0, rx1 - cx0, ry1 - cy0))
     out["keypoints"] += np.array([cx0, cy0], np.float32)

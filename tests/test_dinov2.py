@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from mapdb.errors import InputError, WeightsError
-from mapdb.models import dinov2, load_model
+from mapdb.models import dinov2, load_model, pooling
 
 transformers = pytest.importorskip("transformers")
 
@@ -212,10 +212,10 @@ def test_backbone_extract_contract():
 def test_signed_gem():
     x = torch.rand(3, 50, 8) + 0.01
     usual = x.pow(3).mean(dim=1).pow(1 / 3)
-    assert torch.allclose(dinov2.gem(x, 3.0), usual, atol=1e-6)
-    assert torch.allclose(dinov2.gem(-x, 3.0), -usual, atol=1e-6)
+    assert torch.allclose(pooling.gem(x, 3.0, dim=1, signed=True), usual, atol=1e-6)
+    assert torch.allclose(pooling.gem(-x, 3.0, dim=1, signed=True), -usual, atol=1e-6)
     const = torch.full((1, 7, 4), -0.5)
-    assert torch.allclose(dinov2.gem(const), torch.full((1, 4), -0.5), atol=1e-6)
+    assert torch.allclose(pooling.gem(const, dim=1, signed=True), torch.full((1, 4), -0.5), atol=1e-6)
     # large magnitudes dominate: one big negative value beats many small positive ones
     mixed = torch.cat([torch.full((1, 19, 1), 0.1), torch.full((1, 1, 1), -1.0)], dim=1)
-    assert dinov2.gem(mixed).item() < 0 < mixed.mean().item()
+    assert pooling.gem(mixed, dim=1, signed=True).item() < 0 < mixed.mean().item()

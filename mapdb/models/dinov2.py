@@ -24,6 +24,7 @@ from torch import nn
 
 from mapdb import weights as weights_mod
 from mapdb.errors import InputError, WeightsError
+from mapdb.models.pooling import gem
 
 logger = logging.getLogger(__name__)
 
@@ -377,18 +378,6 @@ def load_into(model: DinoVisionTransformer, sd: StateDict, path: Union[str, Path
 # The mapdb backbone
 # --------------------------------------------------------------------------------------------
 
-def gem(x: torch.Tensor, p: float = 3.0, dim: int = 1, eps: float = 1e-6) -> torch.Tensor:
-    """Signed generalized-mean pooling over `dim`: sign(m) |m|^(1/p), m = mean(sign(x) |x|^p).
-
-    ViT tokens after LayerNorm are zero-mean per token, so about half the values are negative;
-    the usual GeM clamps them to eps and would discard that half. The signed power keeps both signs
-    and reduces to the usual GeM for non-negative inputs.
-    """
-    x = x.float()  # |x|^3 of large ViT activations overflows float16
-    m = (x.sign() * x.abs().pow(p)).mean(dim=dim)
-    return m.sign() * m.abs().clamp(min=eps).pow(1.0 / p)
-
-
 class DinoBackbone(nn.Module):
     """DINOv2 as a mapdb backbone.
 
@@ -436,7 +425,7 @@ class DinoBackbone(nn.Module):
     def extract(self, images: torch.Tensor) -> Dict[str, torch.Tensor]:
         feats = self.vit.forward_features(self.preprocess(images))
         patch = feats["patch"]  # (B, h, w, D)
-        pooled = F.normalize(gem(patch.flatten(1, 2), self.gem_p, dim=1), dim=-1)
+        pooled = F.normalize(gem(patch.flatten(1, 2), self.gem_p, dim=1, signed=True), dim=-1)
         cls = F.normalize(feats["cls"], dim=-1)
         glob = F.normalize(torch.cat([pooled, cls], dim=-1), dim=-1)
         dense = F.normalize(patch.permute(0, 3, 1, 2), dim=1).contiguous()

@@ -20,7 +20,7 @@ import torch.nn.functional as F
 
 from mapdb import weights as weights_mod
 from mapdb.errors import InputError, WeightsError
-from mapdb.models.xfeat import gem
+from mapdb.models.pooling import gem
 
 logger = logging.getLogger(__name__)
 

@@ -88,6 +88,6 @@ def load(weights: Optional[Union[str, Path]] = None, pretrained: bool = True,
         except (RuntimeError, TypeError, AttributeError) as exc:
             raise WeightsError(f"{path}: not a SASCM head for conf {model.conf} "
                                f"({str(exc).splitlines()[0]}); pass the matching --head file "
-                               f"or retrain with tools/train_sascm.py") from None
+                               f"or train a new one for this conf") from None
         logger.info("sascm head from %s", path)
     return model.to(device).eval()

@@ -18,6 +18,7 @@ import torch.nn.functional as F
 
 from mapdb import weights as weights_mod
 from mapdb.errors import InputError
+from mapdb.models.pooling import gem, pad_to_multiple
 
 logger = logging.getLogger(__name__)
 
@@ -153,24 +154,6 @@ def load(pretrained: bool = True, weights: Optional[Path] = None,
         load_state(model, path)
         logger.debug("xfeat weights from %s", path)
     return model.eval().to(device)
-
-
-def gem(x: torch.Tensor, p: float = 3.0, eps: float = 1e-6) -> torch.Tensor:
-    """Generalised-mean pooling over H, W: (B, C, H, W) -> (B, C); p=1 is average pooling.
-
-    Features are clamped at eps first (GeM is defined on non-negative activations).
-    """
-    return x.clamp(min=eps).pow(p).mean(dim=(-2, -1)).pow(1.0 / p)
-
-
-def pad_to_multiple(x: torch.Tensor, multiple: int = 32) -> torch.Tensor:
-    """Reflect-pad bottom/right to multiples of `multiple` (replicate for tiny images)."""
-    h, w = x.shape[-2:]
-    ph, pw = (-h) % multiple, (-w) % multiple
-    if ph == 0 and pw == 0:
-        return x
-    mode = "reflect" if ph < h and pw < w else "replicate"
-    return F.pad(x, (0, pw, 0, ph), mode=mode)
 
 
 class XFeatBackbone(nn.Module):
