@@ -316,7 +316,7 @@ def weights():
 @threads_opt
 @clean_errors
 def demo(workdir, threads):
-    """Build a pack from sample_maps/, fly a simulated flight over it, localize and score it."""
+    """Build a pack from the bundled sample maps, fly a simulated flight over it, localize and score it."""
     from mapdb.demo import run_demo
 
     run_demo(workdir, threads=threads, echo=click.echo)

@@ -10,8 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable, Optional
 
-REPO = Path(__file__).resolve().parents[1]
-SAMPLE = REPO / "sample_maps"
+SAMPLE = Path(__file__).resolve().parent / "data" / "sample_maps"  # package data: wheels have it
 MAP = "sample_summer.tif"  # pack imagery
 FLIGHT_MAP = "sample_autumn.tif"  # flight-time imagery
 
@@ -21,7 +20,8 @@ def sample_paths() -> tuple[Path, Path]:
 
     a, b = SAMPLE / MAP, SAMPLE / FLIGHT_MAP
     if not (a.is_file() and b.is_file()):
-        raise InputError(f"sample maps missing in {SAMPLE}; run python tools/make_sample_map.py")
+        raise InputError(f"sample maps missing in {SAMPLE}; reinstall mapdb, or regenerate them "
+                         "from a source checkout with python tools/make_sample_map.py")
     return a, b
 
 

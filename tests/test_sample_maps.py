@@ -1,5 +1,5 @@
-"""sample_maps/: the committed GeoTIFFs are what sample_maps/README.md says (EPSG:32633, 0.5 m/px,
-co-registered, an invalid strip on the documented edge, JPEG tiles with overviews), and
+"""mapdb/data/sample_maps/: the committed GeoTIFFs are what their README.md says (EPSG:32633,
+0.5 m/px, co-registered, an invalid strip on the documented edge, JPEG tiles with overviews), and
 tools/make_sample_map.py regenerates them byte for byte."""
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from rasterio.windows import Window
 from mapdb.tiling import open_mosaic
 
 ROOT = Path(__file__).resolve().parents[1]
-MAPS = ROOT / "sample_maps"
+MAPS = ROOT / "mapdb" / "data" / "sample_maps"
 NAMES = ("sample_summer.tif", "sample_autumn.tif")
 REGEN_TIMEOUT_S = 60  # ~9 s on an idle 2-core machine; a busier one skips instead of stalling
 

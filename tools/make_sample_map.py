@@ -1,6 +1,6 @@
-"""Generate sample_maps/: one synthetic mixed landscape, georeferenced, in two seasons.
+"""Generate mapdb/data/sample_maps/ (package data, so `mapdb demo` works from a wheel): one synthetic mixed landscape, georeferenced, in two seasons.
 
-    python tools/make_sample_map.py [--out sample_maps] [--seed 0]
+    python tools/make_sample_map.py [--out mapdb/data/sample_maps] [--seed 0]
 
 The place is a village of street grids in a patchwork of small fields. The village (about 40 % of
 the area) has detached and terraced houses with gabled, hipped and flat roofs (ridge lines,
@@ -1635,7 +1635,7 @@ def write_geotiff(path: Path, rgb: np.ndarray, mask: np.ndarray, season: str, se
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "sample_maps")
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "mapdb" / "data" / "sample_maps")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--size", type=int, default=SIZE, help="pixels per side (default 1536)")
     args = ap.parse_args(argv)
