@@ -25,7 +25,7 @@ from typing import Iterator, Optional, Sequence
 import numpy as np
 
 from mapdb import __version__
-from mapdb.errors import PackError, PackExistsError
+from mapdb.errors import InputError, PackError, PackExistsError
 from mapdb.outputs import check_outputs, write_error
 from mapdb.types import Tile
 
@@ -119,10 +119,9 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     inputs = [Path(p) for p in inputs]
     check_outputs({"-o": pack}, inputs, overwrite=overwrite, error=PackError,
                   exists_error=PackExistsError)
-    if not 0 <= overlap < 1:
-        raise PackError(f"--overlap must be in [0, 1), got {overlap}")
     if tile_px < 64 or tile_px % 32:
-        raise PackError(f"--tile-px must be a multiple of 32 and >= 64, got {tile_px}")
+        raise InputError(f"--tile-px must be a multiple of 32 and >= 64, got {tile_px}")
+    tiling.stride_px(tile_px, overlap)  # the one overlap check, before any file is opened
 
     mosaics = [tiling.open_mosaic(p, bands) for p in inputs]
     wcrs = tiling.working_crs(mosaics, crs)

@@ -51,7 +51,8 @@ REGISTRY = {
                    "facebook/dinov2-base model.safetensors and pass --weights PATH or put it in "
                    "$MAPDB_WEIGHTS"),
         WeightSpec("sascm_head", "sascm_head.pt", None, None, None,
-                   "train one with tools/train_sascm.py and pass --head PATH"),
+                   "no trained head ships yet: the query runs training-free SoftMNN without one; pass a "
+                   "head trained for this conf with --head PATH"),
     ]
 }
 

@@ -1,0 +1,54 @@
+"""The query's caches: bounded, least recently used first out, each value made once."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mapdb.query.cache import LRU, TileCache
+
+
+def test_lru_evicts_the_least_recently_used():
+    made = []
+    c = LRU(2)
+
+    def get(k):
+        return c.get(k, lambda: made.append(k) or k * 10)
+
+    assert [get(1), get(2), get(1), get(3)] == [10, 20, 10, 30]
+    assert 1 in c and 2 not in c and 3 in c and len(c) == 2
+    assert made == [1, 2, 3] and (c.hits, c.misses) == (1, 3)
+    with pytest.raises(ValueError):
+        LRU(0)
+
+
+class FakePack:
+    """Counts reads; the cache must not repeat them."""
+
+    def __init__(self):
+        self.reads = []
+
+    def tile(self, i):
+        self.reads.append(("tile", i))
+        return type("T", (), {"array": np.zeros((8, 8, 3), np.uint8), "mask": np.ones((8, 8), bool)})
+
+    def dense(self, ids):
+        self.reads.append(("dense", tuple(ids)))
+        return np.ones((len(ids), 2, 2, 4), np.float32)
+
+
+def test_tile_cache_reads_each_tile_once_per_scale():
+    pack = FakePack()
+    tc = TileCache(pack, tiles=4, dense=4)
+    calls = []
+
+    def detect(img, mask, f):
+        calls.append(f)
+        return {"keypoints": np.zeros((0, 2))}
+
+    for _ in range(3):
+        tc.fine(5, 2.0, detect)
+        assert tc.dense(5).dtype == np.float16
+    tc.fine(5, 1.0, detect)
+    assert calls == [2.0, 1.0]
+    assert pack.reads == [("tile", 5), ("dense", (5,))]
