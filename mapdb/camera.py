@@ -56,9 +56,14 @@ def nadir(yaw_deg: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [-s, -c, 0.0], [0.0, 0.0, -1.0]])
 
 
+def tilt(roll_deg: float, pitch_deg: float) -> np.ndarray:
+    """(3, 3) Ry(roll) Rx(pitch): tilted camera axes in the axes of the same camera at nadir."""
+    return _ry(roll_deg) @ _rx(pitch_deg)
+
+
 def camera_to_enu(yaw_deg: float, roll_deg: float = 0.0, pitch_deg: float = 0.0) -> np.ndarray:
     """(3, 3) rotation taking camera-frame vectors to ENU, mapdb convention (module docstring)."""
-    return nadir(yaw_deg) @ _ry(roll_deg) @ _rx(pitch_deg)
+    return nadir(yaw_deg) @ tilt(roll_deg, pitch_deg)
 
 
 def attitude(r_cam_to_enu: np.ndarray) -> tuple[float, float, float]:
@@ -100,7 +105,7 @@ def from_dji(yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> tuple[f
 
 def tilt_deg(roll_deg: float, pitch_deg: float) -> float:
     """Angle between the optical axis and nadir."""
-    z = (_ry(roll_deg) @ _rx(pitch_deg))[:, 2]
+    z = tilt(roll_deg, pitch_deg)[:, 2]
     return math.degrees(math.acos(max(-1.0, min(1.0, z[2]))))
 
 

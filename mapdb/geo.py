@@ -123,3 +123,22 @@ def crs_name(crs: CRSLike) -> str:
     p = to_pyproj(crs)
     code = p.to_epsg()
     return f"EPSG:{code}" if code is not None else p.to_wkt()
+
+
+ENU_PROBE_M = 5.0  # geodesic step for the local projection Jacobian
+
+
+def enu_jacobian(crs: CRSLike, x: float, y: float) -> np.ndarray:
+    """(2, 2) d(x, y in `crs`) / d(east, north metres) at (x, y), by geodesic probes.
+
+    It carries the projection's meridian convergence and scale (and, for non-conformal CRSs, its
+    shear) so that true headings and true metres land right in the working CRS.
+    """
+    lon, lat = (float(v) for v in to_lonlat(x, y, crs))
+    cols = []
+    for az in (90.0, 0.0):  # east, north
+        lo, la, _ = _GEOD.fwd([lon, lon], [lat, lat], [az, az + 180.0],
+                              [ENU_PROBE_M, ENU_PROBE_M])
+        px, py = from_lonlat(np.array(lo), np.array(la), crs)
+        cols.append(((px[0] - px[1]) / (2 * ENU_PROBE_M), (py[0] - py[1]) / (2 * ENU_PROBE_M)))
+    return np.array(cols).T

@@ -100,19 +100,76 @@ def _centre_convention(m: np.ndarray) -> np.ndarray:
     """The 2x3 affine `m` (pixel corners, pixel (0, 0) spans [0, 1)) as OpenCV's warps read it
     (pixel centres at integer coordinates): x_cv = m(x_cv + 0.5) - 0.5."""
     out = m.copy()
+    if m.shape == (3, 3):  # a homography: conjugate by the half-pixel shift
+        t = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
+        return np.linalg.inv(t) @ m @ t
     out[:, 2] += m[:, :2] @ np.array([0.5, 0.5]) - 0.5
     return out
 
 
-def prepare(image: np.ndarray, image_gsd: float, level: int, level_gsd: float,
-            yaw_deg: float) -> Prepared:
-    """Resample `image` (ground resolution `image_gsd` m/px) to `level_gsd` and rotate north-up."""
-    scale = image_gsd / level_gsd
-    out, mask, m = rotate_scale(image, yaw_deg, scale)
+def nadir_homography(k, roll_deg: float, pitch_deg: float) -> np.ndarray:
+    """(3, 3) homography (pixel-corner convention) from an image taken with a camera tilted by
+    (roll, pitch) (mapdb convention) to the view of the same camera looking straight down from
+    the same point, yaw kept: K Ry(roll) Rx(pitch) K^-1. Over flat ground the result is a true
+    orthographic map at the nadir ground resolution (height / focal)."""
+    from mapdb import camera
+
+    kk = k.K()
+    h = kk @ camera.tilt(roll_deg, pitch_deg) @ np.linalg.inv(kk)
+    t = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])  # OpenCV -> corners
+    return t @ h @ np.linalg.inv(t)
+
+
+MAX_RECTIFIED_SIDE = 3.0  # a rectified canvas spans at most this x the nadir frame's diagonal
+
+
+def warp_rotate_scale(image: np.ndarray, yaw_deg: float, scale: float,
+                      pre: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`rotate_scale` after the perspective `pre` (3x3, pixel corners): rectify, then scale and
+    rotate north-up. The canvas holds the whole warped frame, clipped where a strongly tilted
+    frame would stretch towards its horizon. Returns (image, mask, M) with M the 3x3 homography
+    from input px to output px."""
     h, w = image.shape[:2]
-    cx, cy = m @ np.array([w / 2.0, h / 2.0, 1.0])
-    return Prepared(out, mask, level_gsd, level, yaw_deg % 360.0, (float(cx), float(cy)),
-                    np.vstack([m, [0.0, 0.0, 1.0]]))
+    rot = np.vstack([cv2.getRotationMatrix2D((w / 2.0, h / 2.0), -yaw_deg, scale), [0, 0, 1]])
+    m = rot @ pre
+    corners = np.array([[0, 0, 1], [w, 0, 1], [w, h, 1], [0, h, 1]], np.float64) @ m.T
+    if np.any(corners[:, 2] <= 1e-9):
+        raise ValueError("the tilt puts part of the frame above the horizon")
+    corners = corners[:, :2] / corners[:, 2:]
+    c = m @ np.array([w / 2.0, h / 2.0, 1.0])
+    c = c[:2] / c[2]
+    half = MAX_RECTIFIED_SIDE * scale * np.hypot(w, h) / 2
+    lo = np.maximum(np.floor(corners.min(0)), np.floor(c - half))
+    hi = np.minimum(np.ceil(corners.max(0)), np.ceil(c + half))
+    m = np.array([[1.0, 0.0, -lo[0]], [0.0, 1.0, -lo[1]], [0.0, 0.0, 1.0]]) @ m
+    out_w, out_h = int(hi[0] - lo[0]), int(hi[1] - lo[1])
+    src = image
+    if scale < 0.5:  # antialias first: warpPerspective only interpolates
+        src = cv2.resize(image, (max(1, round(w * 2 * scale)), max(1, round(h * 2 * scale))),
+                         interpolation=cv2.INTER_AREA)
+    pre_s = np.diag([src.shape[1] / w, src.shape[0] / h, 1.0])
+    m_cv = _centre_convention(m @ np.linalg.inv(pre_s))
+    out = cv2.warpPerspective(src, m_cv, (out_w, out_h), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT)
+    mask = cv2.warpPerspective(np.full(src.shape[:2], 255, np.uint8), m_cv, (out_w, out_h),
+                               flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0
+    return out, mask, m
+
+
+def prepare(image: np.ndarray, image_gsd: float, level: int, level_gsd: float,
+            yaw_deg: float, rectify: Optional[np.ndarray] = None) -> Prepared:
+    """Resample `image` (nadir ground resolution `image_gsd` m/px) to `level_gsd` and rotate it
+    north-up; with `rectify` (a `nadir_homography`) warp a tilted frame to a nadir view first."""
+    scale = image_gsd / level_gsd
+    h, w = image.shape[:2]
+    if rectify is None:
+        out, mask, m = rotate_scale(image, yaw_deg, scale)
+        m = np.vstack([m, [0.0, 0.0, 1.0]])
+    else:
+        out, mask, m = warp_rotate_scale(image, yaw_deg, scale, rectify)
+    c = m @ np.array([w / 2.0, h / 2.0, 1.0])
+    return Prepared(out, mask, level_gsd, level, yaw_deg % 360.0,
+                    (float(c[0] / c[2]), float(c[1] / c[2])), m)
 
 
 def center_crop(prep: Prepared, size: int) -> tuple[np.ndarray, tuple[int, int]]:

@@ -50,6 +50,7 @@ import cv2
 import numpy as np
 
 from mapdb.camera import camera_to_enu
+from mapdb.geo import enu_jacobian
 from mapdb.errors import GeorefError, InputError, RasterReadError
 
 logger = logging.getLogger(__name__)
@@ -74,7 +75,6 @@ EPOCH = datetime(2024, 6, 1, 10, 0, 0, tzinfo=timezone.utc)
 CSV_NAME = "flight.csv"
 FRAME_FMT = "frame_{:05d}.jpg"
 _STRIP = 256  # rows per block when computing ray maps (bounds memory for large frames)
-_PROBE_M = 5.0  # geodesic step for the local projection Jacobian
 
 Altitude = Union[float, Tuple[float, float]]
 
@@ -158,26 +158,6 @@ def ground_offsets(rays: np.ndarray, pose: Pose) -> tuple[np.ndarray, np.ndarray
         raise InputError("camera rays reach the horizon: reduce the field of view or the tilt")
     t = pose.alt_m / down
     return t * de, t * dn
-
-
-def enu_jacobian(work_crs, x: float, y: float) -> np.ndarray:
-    """(2, 2) d(working-CRS x, y) / d(east, north metres) at (x, y), by geodesic probes.
-
-    It carries the projection's meridian convergence and scale (and, for non-conformal CRSs, its
-    shear) so that true headings and true metres land right in the working CRS.
-    """
-    from pyproj import Geod
-
-    from mapdb.geo import from_lonlat, to_lonlat
-
-    geod = Geod(ellps="WGS84")
-    lon, lat = (float(v) for v in to_lonlat(x, y, work_crs))
-    cols = []
-    for az in (90.0, 0.0):  # east, north
-        lo, la, _ = geod.fwd([lon, lon], [lat, lat], [az, az + 180.0], [_PROBE_M, _PROBE_M])
-        px, py = from_lonlat(np.array(lo), np.array(la), work_crs)
-        cols.append(((px[0] - px[1]) / (2 * _PROBE_M), (py[0] - py[1]) / (2 * _PROBE_M)))
-    return np.array(cols).T
 
 
 def working_crs(src):

@@ -268,3 +268,49 @@ def test_center_crop_off_the_edge_and_fully_outside():
     assert np.all(crop[10:, 10:] == 9) and np.all(crop[:10] == 0) and np.all(crop[:, :10] == 0)
     crop, _ = center_crop(_prep(img, (500.0, 500.0)), 20)
     assert crop.shape == (20, 20, 3) and not crop.any()
+
+
+# -- rectification of tilted frames --------------------------------------------------------------
+
+
+@pytest.mark.parametrize("roll,pitch", [(0.0, 25.0), (-12.0, 8.0), (30.0, -30.0)])
+def test_a_tilted_frame_rectified_matches_the_nadir_view(tmp_path, make_geotiff, roll, pitch):
+    """Render the same place from the same point, tilted and straight down; rectified with the
+    known tilt, the tilted frame shows what the nadir one shows, pixel for pixel."""
+    import rasterio
+
+    from mapdb import simulate as sm
+    from mapdb.camera import Intrinsics
+    from mapdb.prepare import nadir_homography, prepare
+
+    rng = np.random.default_rng(3)  # fine texture: a wrong warp cannot hide in smooth areas
+    noise = cv2.GaussianBlur(rng.uniform(0, 255, (1400, 1400, 3)).astype(np.float32), (0, 0), 2.0)
+    texture = np.clip((noise - noise.mean()) * 4 + 128, 0, 255).astype(np.uint8)
+    path = make_geotiff(size=(1400, 1400), res=0.25, data=texture)
+    cam = sm.Camera(320, 240, 60.0)
+    with rasterio.open(path) as src:
+        work = sm.working_crs(src)
+        x, y = src.transform @ (700, 700)
+        tilted, _ = sm.render_frame(src, work, sm.Pose(x, y, 40.0, 30.0, roll, pitch), cam)
+        nadir, _ = sm.render_frame(src, work, sm.Pose(x, y, 40.0, 30.0), cam)
+    tilted, nadir = tilted.astype(np.uint8), nadir.astype(np.uint8)
+    k = Intrinsics.centred(320, 240, cam.focal_px)
+    gsd = cam.gsd(40.0)
+    hpre = nadir_homography(k, roll, pitch)
+    rect = prepare(tilted, gsd, 0, gsd, 30.0, hpre)
+    ref = prepare(nadir, gsd, 0, gsd, 30.0)
+    # the nadir point: the principal point of the nadir view (pixel corners), in each canvas
+    pp = np.array([160.0, 120.0, 1.0])
+    a, b = rect.to_prep @ np.linalg.inv(hpre) @ pp, ref.to_prep @ pp
+    off = a[:2] / a[2] - b[:2] / b[2]
+    # compare where both canvases hold valid pixels, after aligning them by that offset
+    h, w = ref.image.shape[:2]
+    ys, xs = np.mgrid[0:h, 0:w]
+    u, v = np.rint(xs + off[0]).astype(int), np.rint(ys + off[1]).astype(int)
+    inside = (u >= 0) & (v >= 0) & (u < rect.image.shape[1]) & (v < rect.image.shape[0])
+    both = inside.copy()
+    both[inside] = ref.mask[inside] & rect.mask[v[inside], u[inside]]
+    erode = cv2.erode(both.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    diff = np.abs(ref.image[erode].astype(float) - rect.image[v[erode], u[erode]].astype(float))
+    assert erode.sum() > 0.05 * h * w  # a 25 deg tilt at 40 m moves the view by 19 m
+    assert np.median(diff) < 4, np.median(diff)  # the opposite tilt: ~38

@@ -51,6 +51,23 @@ class Timer:
             self.ms[stage] = self.ms.get(stage, 0.0) + 1000 * (time.perf_counter() - t0)
 
 
+@dataclass(frozen=True)
+class Shot:
+    """One decoded frame as the stages need it."""
+
+    frame: Frame
+    image: np.ndarray  # decoded pixels (possibly smaller than the full image)
+    k: Any  # `camera.Intrinsics` of the decoded image, None when the focal length is unknown
+    rectify: Optional[np.ndarray]  # nadir homography of a frame with a logged tilt, else None
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.image.shape[1], self.image.shape[0]
+
+
+MIN_RECTIFY_DEG = 0.5  # a logged tilt below this is not worth a perspective warp
+
+
 def _chw(hwc: np.ndarray):
     import torch
 
@@ -141,10 +158,11 @@ class Localizer:
         if plans is None:
             plans = hypotheses.scale_plans(frame, c, self.levels, self.tile_px, full_w)
         decoded = image.shape[1] / full_w  # the decode may have shrunk the image
+        shot = self._shot(frame, image)
         verified: list[Candidate] = []
         for plan in plans:
             for hyp in hypotheses.yaw_plan(frame.yaw_deg, c, self.yaw):
-                verified += self._try(image, plan.frame_gsd / decoded, plan, hyp, timer)
+                verified += self._try(shot, plan.frame_gsd / decoded, plan, hyp, timer)
                 if self.policy.settled(self.policy.best(verified)):
                     break
             if self.policy.settled(self.policy.best(verified)):
@@ -155,7 +173,18 @@ class Localizer:
             return Fix(frame.name, d.status, inliers=0 if top is None else top.inliers,
                        score=0.0 if top is None else round(top.score, 3),
                        tile=-1 if top is None else top.tile, message=d.message)
-        return self._fix(frame, d.best)
+        return self._fix(shot, d.best, timer)
+
+    def _shot(self, frame: Frame, image: np.ndarray) -> Shot:
+        from mapdb import camera, prepare
+        from mapdb.query import pose
+
+        k = pose.frame_intrinsics(frame, image.shape[1], image.shape[0])
+        rectify = None
+        if k is not None and frame.roll_deg is not None and frame.pitch_deg is not None \
+                and camera.tilt_deg(frame.roll_deg, frame.pitch_deg) >= MIN_RECTIFY_DEG:
+            rectify = prepare.nadir_homography(k, frame.roll_deg, frame.pitch_deg)
+        return Shot(frame, image, k, rectify)
 
     def _load(self, frame: Frame, plans: Optional[list[ScalePlan]]) -> np.ndarray:
         from mapdb import flightlog
@@ -169,7 +198,7 @@ class Localizer:
                            * p.frame_gsd / self.levels[p.level])
         return flightlog.load_image(frame, max_side=max_side)
 
-    def _try(self, image: np.ndarray, image_gsd: float, plan: ScalePlan, hyp: YawHypothesis,
+    def _try(self, shot: Shot, image_gsd: float, plan: ScalePlan, hyp: YawHypothesis,
              timer: Timer) -> list[Candidate]:
         """Prepare the frame under one hypothesis, retrieve and verify its candidates; returns
         those that passed the geometric checks."""
@@ -177,8 +206,10 @@ class Localizer:
         from mapdb.query.match import fine_factor, in_box, keep_inside, subset
 
         c = self.conf
+        image = shot.image
         with timer("prepare"):
-            prep = prepare.prepare(image, image_gsd, plan.level, self.levels[plan.level], hyp.yaw)
+            prep = prepare.prepare(image, image_gsd, plan.level, self.levels[plan.level], hyp.yaw,
+                                   shot.rectify)
         with timer("retrieve"):
             q = self.retriever.describe(prep)
             cands = self.retriever.search(q, prep.level, hyp.top_k)
@@ -195,7 +226,7 @@ class Localizer:
         f = fine_factor(c, min(image.shape[:2]), image_gsd, prep.gsd)
         with timer("fine"):
             prep_f = prep if f == 1 else prepare.prepare(image, image_gsd, prep.level, prep.gsd / f,
-                                                         prep.yaw_deg)
+                                                         prep.yaw_deg, shot.rectify)
             ox, oy, side = q.box  # region A: the frame's central region, at the fine scale
             fr = self.matcher.detect(prep_f.image, region=tuple(v * f for v in (
                 ox, oy, ox + side, oy + side)))
@@ -258,15 +289,80 @@ class Localizer:
 
         return localize.tile_to_world(self.pack.spec(tile).transform, px)
 
-    def _fix(self, frame: Frame, cand: Candidate) -> Fix:
+    def _fix(self, shot: Shot, cand: Candidate, timer: Timer) -> Fix:
+        """The fix: the image centre's ground point, and the camera's position when its pose
+        can be solved (`position: camera`); IMPLAUSIBLE when that pose contradicts the log."""
         from mapdb import geo
 
+        frame = shot.frame
         x, y = cand.xy
         lon, lat = (float(v[0]) for v in geo.to_lonlat([x], [y], self.pack.crs))
-        return Fix(frame.name, Status.OK, lat=lat, lon=lon, x=x, y=y, crs=self.crs_name,
-                   yaw_deg=None if cand.yaw is None else round(cand.yaw, 1), inliers=cand.inliers,
-                   score=round(cand.score, 3), tile=cand.tile, ground_lat=lat, ground_lon=lon,
-                   position=Position.CENTRE)
+        fix = Fix(frame.name, Status.OK, lat=lat, lon=lon, x=x, y=y, crs=self.crs_name,
+                  yaw_deg=None if cand.yaw is None else round(cand.yaw, 1), inliers=cand.inliers,
+                  score=round(cand.score, 3), tile=cand.tile, ground_lat=lat, ground_lon=lon,
+                  position=Position.CENTRE)
+        if self.conf.position == "centre" or self.conf.retrieval_only:
+            return fix
+        with timer("pose"):
+            cp, why = self._camera_pose(shot, cand)
+        if cp is None:
+            logger.info("%s: %s; reporting the image centre", frame.name, why)
+            return fix
+        clon, clat = (float(v[0]) for v in geo.to_lonlat([cp.x], [cp.y], self.pack.crs))
+        fix.lat, fix.lon, fix.x, fix.y = clat, clon, cp.x, cp.y
+        fix.alt_m, fix.yaw_deg = round(cp.height_m, 2), round(cp.yaw_deg, 2)
+        fix.roll_deg, fix.pitch_deg = round(cp.roll_deg, 2), round(cp.pitch_deg, 2)
+        fix.position = Position.CAMERA
+        fix.sigma_e_m, fix.sigma_n_m = (float(np.sqrt(cp.cov_en[i, i])) for i in (0, 1))
+        fix.cov_en_m2 = float(cp.cov_en[0, 1])
+        problem = self._implausible(frame, cp)
+        if problem:
+            fix.status, fix.message = Status.IMPLAUSIBLE, problem
+        return fix
+
+    def _camera_pose(self, shot: Shot, cand: Candidate):
+        """(CameraPose, '') from the candidate's inlier correspondences, or (None, why not)."""
+        from mapdb import localize
+        from mapdb.query import pose
+
+        m, prep = cand.match, cand.prep
+        f = prep.gsd and self.levels[cand.level] / prep.gsd  # the fine matching scale
+        # frame keypoints: prepared px (OpenCV centres) -> decoded image px
+        corner = np.asarray(m.frame_kp, np.float64) + 0.5
+        img = localize.project(np.linalg.inv(prep.to_prep), corner) - 0.5
+        tile_px = (np.asarray(m.tile_kp, np.float64) + 0.5) / f
+        t = self.pack.spec(cand.tile).transform
+        wx, wy = t @ (tile_px[:, 0], tile_px[:, 1])
+        world = np.column_stack([wx, wy, np.zeros(len(wx))])  # the pack's plane
+        lf = pose.LocalFrame.at(self.pack.crs, float(np.mean(wx)), float(np.mean(wy)))
+        frame, k = shot.frame, shot.k
+        if k is None:
+            cp = pose.solve_unknown_focal(img, world, shot.size, lf)
+            return (cp, "") if cp is not None else (
+                None, "focal length unknown and not told by this near-nadir view")
+        c = self.conf
+        prior = pose.AttitudePrior(frame.roll_deg, frame.pitch_deg, c.attitude_sigma_deg) \
+            if frame.roll_deg is not None and frame.pitch_deg is not None else \
+            pose.AttitudePrior(0.0, 0.0, c.free_tilt_sigma_deg)
+        cp = pose.solve(img, world, k, lf, c.pose_method, prior, c.pose_inflation)
+        return (cp, "") if cp is not None else (None, "the camera pose did not solve")
+
+    def _implausible(self, frame: Frame, cp) -> str:
+        """Why a solved pose cannot be the camera's (below ground, or far from the logged height
+        or tilt), '' when it can. A free and strong false-fix filter."""
+        c = self.conf
+        if cp.height_m <= 0:
+            return f"the camera would be {cp.height_m:.1f} m, below the map surface"
+        alt = frame.alt_agl_m
+        if alt and abs(cp.height_m - alt) > c.max_alt_err * alt:
+            return (f"the camera would be {cp.height_m:.0f} m above the map, the log says "
+                    f"{alt:.0f} m (more than {c.max_alt_err:.0%} off)")
+        if frame.roll_deg is not None and frame.pitch_deg is not None:
+            err = float(np.hypot(cp.roll_deg - frame.roll_deg, cp.pitch_deg - frame.pitch_deg))
+            if err > c.max_tilt_err_deg:
+                return (f"the camera tilt (roll {cp.roll_deg:.1f}, pitch {cp.pitch_deg:.1f}) is "
+                        f"{err:.0f} deg from the logged attitude")
+        return ""
 
 
 # -- the pipeline -------------------------------------------------------------------------------

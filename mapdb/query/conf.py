@@ -55,6 +55,24 @@ class QueryConf(Conf):
                               min=1)
     max_rot_deg: float = option(30.0, "accepted residual rotation (at least half the sweep step "
                                 "+ 7.5)", min=0, max=180, min_open=True)
+    # camera pose
+    position: str = option("camera", "what lat/lon report: 'camera' (the drone: the camera pose "
+                           "solved from the fix) or 'centre' (the image centre's ground point, as "
+                           "the paper)", choices=("camera", "centre"))
+    pose_method: str = option("pnp", "'pnp' (IPPE/SQPnP + Levenberg-Marquardt) or 'homography' "
+                              "(decomposition with K)", choices=("pnp", "homography"))
+    attitude_sigma_deg: float = option(1.0, "1-sigma of a logged camera attitude (gimbal, "
+                                       "autopilot), degrees: how much the pose trusts it",
+                                       min=0, min_open=True)
+    free_tilt_sigma_deg: float = option(3.0, "without a logged attitude: 1-sigma of the camera's "
+                                        "tilt from nadir, degrees", min=0, min_open=True)
+    pose_inflation: float = option(1.0, "reprojection residuals are worth this much less than "
+                                   "independent ones (correlated matching errors); calibrated",
+                                   min=1)
+    max_alt_err: float = option(0.3, "refuse a fix whose camera height differs from the logged "
+                                "altitude by more than this fraction", min=0, min_open=True)
+    max_tilt_err_deg: float = option(10.0, "refuse a fix whose camera tilt differs from the logged "
+                                     "attitude by more than this", min=0, min_open=True)
     # yaw hypotheses
     rotations: int = option(8, "yaw sweep size (the prior, its opposite, then 360/rotations "
                             "steps)", min=1, max=72)

@@ -1,0 +1,362 @@
+"""The camera's pose from a verified match: where the drone is, not where the picture's centre is.
+
+A fix's inlier correspondences pair frame pixels with map points (working-CRS x, y and the
+terrain height h: the pack's plane, or its DEM). With the frame's intrinsics this is a
+perspective-n-point problem; its solution is the camera's position (the point vertically below it
+is the drone's position), its height above the map surface and its attitude. A camera tilted by t
+degrees at height a sees its image centre a * tan(t) from that point: 17 m for 0.5 degrees at
+2 km.
+
+Geometry is solved in a local east/north/up frame in true metres around the points (the working
+CRS's scale and meridian convergence, from pyproj, map it back), so the attitude is relative to
+true north and heights are true metres.
+
+Two solvers, compared in `tests/test_pose.py` and the benchmark (DESIGN.md):
+- "pnp": OpenCV's planar IPPE (or SQPnP when the points are not coplanar), then Levenberg-Marquardt
+  on the reprojection error (`solvePnPRefineLM`), with lens distortion;
+- "homography": Zhang's decomposition of the plane-to-image homography with K (planar only).
+
+The position's covariance comes from the reprojection residuals propagated through the Jacobian
+of the projection (`covariance`), in true metres east/north.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import cv2
+import numpy as np
+
+from mapdb import camera
+from mapdb.camera import Intrinsics
+
+MIN_POINTS = 6
+PLANAR_TOL_M = 1e-3  # points whose heights span less than this are treated as a plane
+FOCAL_FOV_RANGE = (5.0, 150.0)  # an estimated focal must give a field of view in this range
+FOCAL_AGREEMENT = 0.2  # the two homography constraints must agree on f within this fraction
+FOCAL_MIN_TILT_DEG = 4.0  # below this the homography barely constrains the focal length
+
+
+@dataclass(frozen=True)
+class CameraPose:
+    """A solved camera pose."""
+
+    x: float  # working CRS of the camera's ground point (the drone's position)
+    y: float
+    height_m: float  # camera height above the points' height datum (0 = the pack's plane)
+    yaw_deg: float  # mapdb convention (mapdb.camera), true north
+    roll_deg: float
+    pitch_deg: float
+    rms_px: float  # reprojection RMS of the correspondences, pixels of the solved image
+    n: int  # correspondences used
+    cov_en: np.ndarray  # (2, 2) covariance of the position, true metres east/north
+    focal_px: float  # the focal length used (of the solved image)
+    focal_estimated: bool  # ... estimated from the match, not given
+    method: str
+
+    @property
+    def tilt_deg(self) -> float:
+        return camera.tilt_deg(self.roll_deg, self.pitch_deg)
+
+
+@dataclass(frozen=True)
+class AttitudePrior:
+    """What is known of the camera's tilt before matching: the logged attitude (roll, pitch,
+    mapdb convention) or nadir, with a 1-sigma in degrees (per axis)."""
+
+    roll_deg: float = 0.0
+    pitch_deg: float = 0.0
+    sigma_deg: float = 3.0
+
+
+@dataclass(frozen=True)
+class LocalFrame:
+    """True east/north metres around `origin` (working CRS) through the CRS's local Jacobian."""
+
+    origin: tuple[float, float]
+    jac: np.ndarray  # (2, 2) d(working x, y) / d(east, north metres)
+
+    @classmethod
+    def at(cls, crs, x: float, y: float) -> "LocalFrame":
+        from mapdb.geo import enu_jacobian
+
+        return cls((float(x), float(y)), enu_jacobian(crs, x, y))
+
+    def to_local(self, xy: np.ndarray) -> np.ndarray:
+        d = np.asarray(xy, np.float64) - np.asarray(self.origin)
+        return np.linalg.solve(self.jac, d.T).T
+
+    def to_grid(self, en: np.ndarray) -> np.ndarray:
+        return np.asarray(self.origin) + np.asarray(en, np.float64) @ self.jac.T
+
+    def rotation(self) -> np.ndarray:
+        """(3, 3) rotation of true ENU into the grid frame (meridian convergence)."""
+        u, _, vt = np.linalg.svd(self.jac)
+        r = np.eye(3)
+        r[:2, :2] = u @ vt
+        return r
+
+
+def frame_intrinsics(frame, width: int, height: int) -> Optional[Intrinsics]:
+    """The camera of a frame decoded at `width` x `height` px, from its metadata (focal length or
+    field of view, principal point, distortion, all of the full image); None when the focal
+    length is unknown."""
+    full_w = frame.width or width
+    full_h = frame.height or height
+    f = frame.focal_px
+    if f is None and frame.hfov_deg is not None:
+        f = full_w / (2 * math.tan(math.radians(frame.hfov_deg) / 2))
+    if f is None or not f > 0:
+        return None
+    dist = tuple(frame.distortion) if frame.distortion else ()
+    if frame.cx_px is not None and frame.cy_px is not None:
+        k = Intrinsics(int(full_w), int(full_h), float(f), float(frame.cx_px), float(frame.cy_px),
+                       dist)
+    else:
+        k = Intrinsics.centred(full_w, full_h, f, dist)
+    return k if width == full_w else k.scaled(width / full_w)
+
+
+def _center(r: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return (-r.T @ t.reshape(3)).reshape(3)
+
+
+def _reprojection(obj: np.ndarray, img: np.ndarray, k: Intrinsics, rvec, tvec) -> np.ndarray:
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, k.K(), k.dist())
+    return proj.reshape(-1, 2) - img
+
+
+def _in_front(obj: np.ndarray, r: np.ndarray, t: np.ndarray) -> bool:
+    z = (obj @ r.T + t.reshape(1, 3))[:, 2]
+    return bool(np.all(z > 0)) and _center(r, t)[2] > 0
+
+
+def solve_pnp(obj: np.ndarray, img: np.ndarray, k: Intrinsics) -> Optional[tuple]:
+    """(rvec, tvec) of the camera seeing local points `obj` (N, 3) at pixels `img` (N, 2):
+    IPPE for coplanar points (the two-fold planar ambiguity decided by reprojection error and
+    the camera being above the ground), SQPnP otherwise, refined by Levenberg-Marquardt."""
+    obj = np.ascontiguousarray(obj, np.float64)
+    img = np.ascontiguousarray(img, np.float64).reshape(-1, 1, 2)
+    if len(obj) < MIN_POINTS:
+        return None
+    planar = float(np.ptp(obj[:, 2])) < PLANAR_TOL_M
+    flag = cv2.SOLVEPNP_IPPE if planar else cv2.SOLVEPNP_SQPNP
+    try:
+        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, img, k.K(), k.dist(), flags=flag)
+    except cv2.error:
+        return None
+    best = None
+    for rv, tv, e in zip(rvecs, tvecs, np.ravel(errs) if errs is not None else [0.0] * n):
+        r, _ = cv2.Rodrigues(rv)
+        if _in_front(obj, r, tv) and (best is None or e < best[2]):
+            best = (rv, tv, float(e))
+    if best is None:
+        return None
+    rv, tv = cv2.solvePnPRefineLM(obj, img, k.K(), k.dist(), best[0].copy(), best[1].copy())
+    r, _ = cv2.Rodrigues(rv)
+    return (rv, tv) if _in_front(obj, r, tv) else (best[0], best[1])
+
+
+def solve_homography(obj: np.ndarray, img: np.ndarray, k: Intrinsics) -> Optional[tuple]:
+    """(rvec, tvec) by decomposing the plane-to-image homography with K (Zhang): H ~ K [r1 r2 t]
+    for points on z = 0 (their mean height is taken as the plane)."""
+    if len(obj) < MIN_POINTS:
+        return None
+    z0 = float(np.mean(obj[:, 2]))
+    und = k.undistort(img)
+    h, _ = cv2.findHomography(obj[:, :2], und, 0)
+    if h is None:
+        return None
+    m = np.linalg.solve(k.K(), h)
+    lam = 2.0 / (np.linalg.norm(m[:, 0]) + np.linalg.norm(m[:, 1]))
+    if m[2, 2] * lam < 0:  # the plane's origin must be in front of the camera
+        lam = -lam
+    r1, r2, t = m[:, 0] * lam, m[:, 1] * lam, m[:, 2] * lam
+    u, _, vt = np.linalg.svd(np.column_stack([r1, r2, np.cross(r1, r2)]))
+    r = u @ vt
+    if np.linalg.det(r) < 0:
+        return None
+    t = t - r @ np.array([0.0, 0.0, z0])  # back from the plane z = z0 to the local frame
+    if not _in_front(obj, r, t):
+        return None
+    rv, _ = cv2.Rodrigues(r)
+    return rv, t.reshape(3, 1)
+
+
+def estimate_focal(obj_xy: np.ndarray, img: np.ndarray, cx: float, cy: float,
+                   width: int) -> Optional[float]:
+    """Focal length (px) from the plane-to-image homography of a tilted view, with the principal
+    point at (cx, cy) and square pixels: the columns of K^-1 H must be orthogonal and of equal
+    length (two equations in 1/f^2, solved by least squares). None when the view is too close to
+    fronto-parallel to tell, the two equations disagree, or the field of view is implausible."""
+    h, _ = cv2.findHomography(np.asarray(obj_xy, np.float64),
+                              np.asarray(img, np.float64) - [cx, cy], 0)
+    if h is None:
+        return None
+    h = h / np.linalg.norm(h)
+    a = np.array([h[0, 0] * h[0, 1] + h[1, 0] * h[1, 1],
+                  h[0, 0] ** 2 + h[1, 0] ** 2 - h[0, 1] ** 2 - h[1, 1] ** 2])
+    c = np.array([h[2, 0] * h[2, 1], h[2, 0] ** 2 - h[2, 1] ** 2])
+    u = -float(a @ c) / max(float(a @ a), 1e-300)  # 1 / f^2
+    if not u > 0:
+        return None
+    f = 1.0 / math.sqrt(u)
+    # each equation alone, where it carries weight: noise near fronto-parallel makes them differ
+    singles = [-ai / ci for ai, ci in zip(a, c) if abs(ai) > 0.1 * np.abs(a).max() and ci != 0]
+    if not singles or any(s <= 0 or abs(math.sqrt(s) - f) > FOCAL_AGREEMENT * f
+                          for s in singles):
+        return None
+    fov = math.degrees(2 * math.atan(width / (2 * f)))
+    return f if FOCAL_FOV_RANGE[0] <= fov <= FOCAL_FOV_RANGE[1] else None
+
+
+def covariance(obj: np.ndarray, img: np.ndarray, k: Intrinsics, rvec, tvec) -> np.ndarray:
+    """(3, 3) covariance of the camera centre (local metres) from the reprojection residuals:
+    sigma^2 (J^T J)^-1 over the pose parameters (rotation vector, centre), J by central
+    differences of the projection."""
+    rvec = np.asarray(rvec, np.float64).reshape(3)
+    r, _ = cv2.Rodrigues(rvec)
+    c = _center(r, np.asarray(tvec, np.float64))
+    p0 = np.concatenate([rvec, c])
+    res = _reprojection(obj, img, k, rvec, np.asarray(tvec)).reshape(-1)
+    dof = max(len(res) - 6, 1)
+    sigma2 = float(res @ res) / dof
+    steps = np.array([1e-6] * 3 + [1e-3 * max(1.0, abs(c[2]))] * 3)
+    jac = np.empty((len(res), 6))
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = steps[i]
+        cols = []
+        for sgn in (1.0, -1.0):
+            p = p0 + sgn * d
+            rr, _ = cv2.Rodrigues(p[:3])
+            cols.append(_reprojection(obj, img, k, p[:3], -rr @ p[3:]).reshape(-1))
+        jac[:, i] = (cols[0] - cols[1]) / (2 * steps[i])
+    try:
+        cov = sigma2 * np.linalg.inv(jac.T @ jac)
+    except np.linalg.LinAlgError:
+        return np.full((3, 3), np.inf)
+    return cov[3:, 3:]
+
+
+def solve(img: np.ndarray, world: np.ndarray, k: Intrinsics, frame: LocalFrame,
+          method: str = "pnp", prior: Optional[AttitudePrior] = None,
+          inflation: float = 1.0) -> Optional[CameraPose]:
+    """The camera pose from pixels `img` (N, 2) of the solved image (OpenCV convention, the
+    image `k` describes) and map points `world` (N, 3: working-CRS x, y, height in metres).
+
+    With `prior`, the pose is the maximum a posteriori one: reprojection residuals (at their
+    own robust scale x `inflation`) against the prior's tilt. A near-nadir view over a plane
+    tells its tilt only through perspective, which cross-date matching errors of a pixel or two
+    already blur by degrees; the prior keeps that blur from moving the position by
+    height x tan(error). `inflation` > 1 says the residuals are correlated (fewer independent
+    points than there are), widening the covariance alike.
+    """
+    img = np.asarray(img, np.float64)
+    world = np.asarray(world, np.float64)
+    if len(img) < MIN_POINTS:
+        return None
+    obj = np.column_stack([frame.to_local(world[:, :2]), world[:, 2]])
+    sol = solve_pnp(obj, img, k) if method == "pnp" else solve_homography(obj, img, k)
+    if sol is None:
+        return None
+    if prior is None and inflation == 1.0:
+        return _pose(obj, img, k, sol, frame, method, False)
+    return _map_pose(obj, img, k, sol, frame, method, prior, inflation)
+
+
+def solve_unknown_focal(img: np.ndarray, world: np.ndarray, size: tuple[int, int],
+                        frame: LocalFrame) -> Optional[CameraPose]:
+    """`solve` for a frame whose focal length is unknown: estimated from the match (principal
+    point at the image centre of a `size` (w, h) image); None when the view does not tell."""
+    w, h = size
+    img = np.asarray(img, np.float64)
+    world = np.asarray(world, np.float64)
+    if len(img) < MIN_POINTS:
+        return None
+    obj = np.column_stack([frame.to_local(world[:, :2]), world[:, 2]])
+    f = estimate_focal(obj[:, :2], img, (w - 1) / 2.0, (h - 1) / 2.0, w)
+    if f is None:
+        return None
+    k = Intrinsics.centred(w, h, f)
+    sol = solve_pnp(obj, img, k)
+    if sol is None:
+        return None
+    pose = _pose(obj, img, k, sol, frame, "pnp", True)
+    return pose if pose.tilt_deg >= FOCAL_MIN_TILT_DEG else None
+
+
+def _pose(obj, img, k: Intrinsics, sol, frame: LocalFrame, method: str,
+          estimated: bool) -> CameraPose:
+    rvec, tvec = sol
+    r, _ = cv2.Rodrigues(rvec)
+    c = _center(r, tvec)
+    res = _reprojection(obj, img, k, rvec, tvec)
+    yaw, roll, pitch = camera.attitude(r.T)
+    x, y = frame.to_grid(c[:2])
+    cov = covariance(obj, img, k, rvec, tvec)
+    return CameraPose(float(x), float(y), float(c[2]), yaw, roll, pitch,
+                      float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))), len(obj), cov[:2, :2],
+                      k.focal_px, estimated, method)
+
+
+def _params_to_rt(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(yaw, roll, pitch, cx, cy, cz) -> world->camera rvec, tvec."""
+    r = camera.camera_to_enu(p[0], p[1], p[2]).T
+    return cv2.Rodrigues(r)[0], -r @ p[3:6]
+
+
+def robust_sigma(res: np.ndarray) -> float:
+    """Per-coordinate scale of (N, 2) pixel residuals (MAD), floored at a quarter pixel."""
+    return max(0.25, 1.4826 * float(np.median(np.abs(res))))
+
+
+def _map_pose(obj, img, k: Intrinsics, sol, frame: LocalFrame, method: str,
+              prior: Optional[AttitudePrior], inflation: float) -> CameraPose:
+    """Levenberg-Marquardt on (yaw, roll, pitch, centre): Huber-weighted reprojection residuals
+    over sigma x inflation, plus the prior's tilt residuals; covariance from the same system."""
+    r, _ = cv2.Rodrigues(sol[0])
+    yaw, roll, pitch = camera.attitude(r.T)
+    p = np.array([yaw, roll, pitch, *_center(r, sol[1])])
+    sigma = robust_sigma(_reprojection(obj, img, k, sol[0], sol[1])) * inflation
+
+    def residuals(q: np.ndarray) -> np.ndarray:
+        rv, tv = _params_to_rt(q)
+        e = _reprojection(obj, img, k, rv, tv).reshape(-1) / sigma
+        w = np.sqrt(np.minimum(1.0, 2.0 / np.maximum(np.abs(e), 1e-12)))  # Huber at 2 sigma
+        out = e * w
+        if prior is not None:
+            out = np.concatenate([out, [(q[1] - prior.roll_deg) / prior.sigma_deg,
+                                        (q[2] - prior.pitch_deg) / prior.sigma_deg]])
+        return out
+
+    steps = np.array([1e-4, 1e-4, 1e-4, 1e-3, 1e-3, 1e-3]) * np.array(
+        [1, 1, 1, 1, 1, max(1.0, abs(p[5]))])
+    lam = 1e-3
+    cost = float(residuals(p) @ residuals(p))
+    for _ in range(30):
+        e0 = residuals(p)
+        jac = np.column_stack([(residuals(p + d) - residuals(p - d)) / (2 * d[i])
+                               for i, d in enumerate(np.diag(steps))])
+        jtj, jte = jac.T @ jac, jac.T @ e0
+        step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jte)
+        new = p + step
+        c_new = float(residuals(new) @ residuals(new))
+        if c_new < cost:
+            p, cost, lam = new, c_new, lam * 0.3
+            if np.all(np.abs(step) < steps * 1e-2):
+                break
+        else:
+            lam *= 10.0
+    try:
+        cov = np.linalg.inv(jac.T @ jac)
+    except np.linalg.LinAlgError:
+        cov = np.full((6, 6), np.inf)
+    rv, tv = _params_to_rt(p)
+    res = _reprojection(obj, img, k, rv, tv)
+    x, y = frame.to_grid(p[3:5])
+    return CameraPose(float(x), float(y), float(p[5]), float(p[0] % 360.0), float(p[1]),
+                      float(p[2]), float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))), len(obj),
+                      cov[3:5, 3:5], k.focal_px, False, method + "+prior" if prior else method)

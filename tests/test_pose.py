@@ -1,0 +1,118 @@
+"""Camera pose from correspondences with a known answer: synthetic cameras over a plane and over
+relief, tilts 0-45 deg, both solvers, the focal estimate, and the attitude conventions."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from mapdb import camera
+from mapdb.camera import Intrinsics
+from mapdb.query import pose
+
+CRS = "EPSG:32633"
+X0, Y0 = 455000.0, 5411000.0
+
+
+def scene(rng, yaw, roll, pitch, alt, k: Intrinsics, n=200, relief=0.0, noise=0.3):
+    """Ground points seen by a camera at (dx, dy, alt) of a local frame, their pixels (+noise),
+    their working-CRS coordinates, and the true camera centre."""
+    frame = pose.LocalFrame.at(CRS, X0, Y0)
+    c = np.array([rng.uniform(-30, 30), rng.uniform(-30, 30), alt])
+    r_ce = camera.camera_to_enu(yaw, roll, pitch)
+    # rays through random pixels, intersected with the ground (iterated for relief)
+    px = np.column_stack([rng.uniform(0, k.width - 1, n), rng.uniform(0, k.height - 1, n)])
+    rays = np.column_stack([(px - [k.cx, k.cy]) / k.focal_px, np.ones(n)]) @ r_ce.T
+    z = np.zeros(n)
+    for _ in range(30):
+        t = (c[2] - z) / -rays[:, 2]
+        pts = c + t[:, None] * rays
+        z = relief * np.sin(pts[:, 0] / 37.0) * np.cos(pts[:, 1] / 23.0) if relief else z
+    obj = np.column_stack([pts[:, :2], z])
+    r_wc = r_ce.T
+    img, _ = cv2.projectPoints(obj, cv2.Rodrigues(r_wc)[0], -r_wc @ c, k.K(), k.dist())
+    img = img.reshape(-1, 2) + rng.normal(0, noise, (n, 2))
+    world = np.column_stack([frame.to_grid(obj[:, :2]), obj[:, 2]])
+    return img, world, frame, c
+
+
+@pytest.mark.parametrize("tilt", [0.0, 0.5, 5.0, 15.0, 30.0, 45.0])
+@pytest.mark.parametrize("relief", [0.0, 20.0])
+def test_pnp_recovers_the_camera(tilt, relief):
+    rng = np.random.default_rng(int(tilt * 10 + relief))
+    k = Intrinsics.centred(1280, 960, 1100.0)
+    for yaw in (0.0, 137.0, 290.0):
+        az = math.radians(rng.uniform(0, 360))
+        roll, pitch = tilt * math.sin(az), tilt * math.cos(az)
+        img, world, frame, c = scene(rng, yaw, roll, pitch, 300.0, k, relief=relief)
+        p = pose.solve(img, world, k, frame)
+        gx, gy = frame.to_grid(c[:2])
+        assert math.hypot(p.x - gx, p.y - gy) < 0.5, (tilt, relief, yaw)
+        assert p.height_m == pytest.approx(300.0, rel=0.003)
+        assert abs((p.yaw_deg - yaw + 180) % 360 - 180) < 0.2
+        assert (p.roll_deg, p.pitch_deg) == pytest.approx((roll, pitch), abs=0.1)
+        assert p.rms_px < 1.0 and p.n == len(img) and not p.focal_estimated
+        # 0.3 px noise over 200 points: a decimetre-level 1-sigma, never zero or absurd
+        assert 0.005 < math.sqrt(p.cov_en[0, 0]) < 1.0
+
+
+@pytest.mark.parametrize("tilt", [0.0, 10.0, 30.0])
+def test_homography_decomposition_agrees_on_a_plane(tilt):
+    rng = np.random.default_rng(7)
+    k = Intrinsics.centred(1000, 750, 900.0)
+    img, world, frame, c = scene(rng, 60.0, 0.0, tilt, 200.0, k)
+    h = pose.solve(img, world, k, frame, method="homography")
+    p = pose.solve(img, world, k, frame, method="pnp")
+    gx, gy = frame.to_grid(c[:2])
+    for q in (h, p):
+        assert math.hypot(q.x - gx, q.y - gy) < 1.5 and q.height_m == pytest.approx(200, rel=0.01)
+    assert p.rms_px <= h.rms_px + 1e-6  # LM minimises what the decomposition does not
+
+
+def test_distortion_is_modelled():
+    rng = np.random.default_rng(3)
+    k = Intrinsics.centred(1200, 900, 1000.0, distortion=(-0.12, 0.03, 0.0, 0.0, 0.0))
+    img, world, frame, c = scene(rng, 10.0, 3.0, -4.0, 120.0, k)
+    p = pose.solve(img, world, k, frame)
+    gx, gy = frame.to_grid(c[:2])
+    assert math.hypot(p.x - gx, p.y - gy) < 0.3 and p.rms_px < 1.0
+    plain = pose.solve(img, world, Intrinsics.centred(1200, 900, 1000.0), frame)
+    assert plain.rms_px > 3 * p.rms_px  # ignoring the lens shows in the residuals
+
+
+@pytest.mark.parametrize("tilt", [20.0, 35.0])
+def test_focal_estimated_from_a_tilted_view(tilt):
+    rng = np.random.default_rng(11)
+    k = Intrinsics.centred(1280, 720, 1400.0)
+    img, world, frame, c = scene(rng, 200.0, 5.0, tilt, 150.0, k, noise=0.2)
+    p = pose.solve_unknown_focal(img, world, (1280, 720), frame)
+    assert p is not None and p.focal_estimated
+    assert p.focal_px == pytest.approx(1400.0, rel=0.05)
+    gx, gy = frame.to_grid(c[:2])
+    assert math.hypot(p.x - gx, p.y - gy) < 3.0
+
+
+def test_a_nadir_view_does_not_pretend_to_know_its_focal():
+    rng = np.random.default_rng(5)
+    k = Intrinsics.centred(1280, 720, 1400.0)
+    img, world, frame, _ = scene(rng, 30.0, 0.0, 0.0, 150.0, k)
+    assert pose.solve_unknown_focal(img, world, (1280, 720), frame) is None
+
+
+def test_too_few_or_degenerate_points():
+    k = Intrinsics.centred(640, 480, 500.0)
+    frame = pose.LocalFrame.at(CRS, X0, Y0)
+    world = np.column_stack([np.full(5, X0), np.full(5, Y0), np.zeros(5)])
+    assert pose.solve(np.zeros((5, 2)), world, k, frame) is None
+
+
+def test_local_frame_carries_convergence_and_scale():
+    frame = pose.LocalFrame.at(CRS, 700000.0, 5411000.0)  # far east of the central meridian
+    en = np.array([[0.0, 100.0]])  # 100 m true north
+    g = frame.to_grid(en)[0] - frame.origin
+    assert 99.9 < math.hypot(*g) < 100.1  # UTM scale near 1
+    assert math.degrees(math.atan2(g[0], g[1])) < -1.0  # grid north is east of true north here
+    assert np.allclose(frame.to_local(frame.to_grid(en)), en)
