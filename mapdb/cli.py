@@ -101,7 +101,8 @@ def main(verbose: int, quiet: int) -> None:
 @click.argument("inputs", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("-o", "--output", "pack", required=True, type=click.Path(path_type=Path),
               help="Pack file to write (.h5).")
-@click.option("--crs", default=None, help="Working CRS, e.g. EPSG:32615 (default: UTM of the centre).")
+@click.option("--crs", default=None, help="Working CRS, e.g. EPSG:32615 (default: UTM when it fits, "
+              "else polar stereographic or a local transverse Mercator; see DESIGN.md).")
 @click.option("--gsd", default=None, help="Ground resolution(s) in m/px, e.g. 0.5,1,2 "
               "(default: the input's native resolution, rounded).")
 @click.option("--tile-px", type=int, default=512, show_default=True, help="Tile side in pixels.")

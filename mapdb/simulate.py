@@ -161,14 +161,14 @@ def ground_offsets(rays: np.ndarray, pose: Pose) -> tuple[np.ndarray, np.ndarray
 
 
 def working_crs(src):
-    """The GeoTIFF's CRS when projected, else the UTM zone of its centre (rasterio CRS)."""
-    from mapdb.geo import to_lonlat, utm_crs
+    """The GeoTIFF's CRS when projected, else the working CRS `mapdb build` would choose for it
+    (`geo.working_crs_for`: UTM, polar stereographic or a local transverse Mercator)."""
+    from mapdb import geo
 
     if src.crs.is_projected:
         return src.crs
-    cx, cy = src.transform @ (src.width / 2.0, src.height / 2.0)
-    lon, lat = (float(v) for v in to_lonlat(cx, cy, src.crs))
-    return utm_crs(lon, lat)
+    return geo.working_crs_for([geo.outline(src.crs, src.transform, src.width, src.height,
+                                            "EPSG:4326")])
 
 
 class _Reprojector:

@@ -2,9 +2,11 @@
 
 rasterio is the only heavy dependency. Inputs are GeoTIFFs or VRTs in any CRS (rotated/sheared
 georeferences included), uint8 or any other real dtype (stretched to uint8 per band), with nodata,
-internal masks or an alpha band. Nothing ever reads a full-resolution raster at once: validation and
-statistics use one decimated read (at most `DECIMATED_PX` on the long side, overviews when present),
-and tiles are windowed reads of a `WarpedVRT` that reprojects on the fly to the level grid.
+internal masks or an alpha band (NaN is always invalid). The working CRS, one for all inputs, is
+`geo.working_crs_for`'s: UTM, polar stereographic or a local transverse Mercator. Nothing ever
+reads a full-resolution raster at once: validation and statistics use one decimated read (at most
+`DECIMATED_PX` on the long side, overviews when present), and tiles are windowed reads of a
+`WarpedVRT` that reprojects on the fly to the level grid.
 
 The tile grid of a level with ground resolution `g` and stride `s = round(tile_px * (1 - overlap))`
 is anchored at the working CRS origin: tile (grid_row, grid_col) has its upper-left corner at
@@ -43,7 +45,6 @@ logger = logging.getLogger(__name__)
 DECIMATED_PX = 1024  # long side of the one decimated read used for stats and the valid area
 STRETCH_PERCENTILES = (2.0, 98.0)  # per-band stretch of non-uint8 inputs to 0..255
 GDAL_CACHE_BYTES = 256 * 2**20  # GDAL block cache while we read: keeps RSS bounded on big mosaics
-_EDGE_PTS = 21  # points per footprint edge when reprojecting extents (curved edges)
 
 PathLike = Union[str, Path]
 
@@ -62,9 +63,9 @@ class MosaicInfo:
     nodata: Optional[float]
     bands: Tuple[int, int, int]  # 1-based band indexes read as R, G, B
     has_alpha: bool
-    res: float  # native pixel size in metres (finer axis), measured in the UTM zone of its centre
+    res: float  # native pixel size on the ground in metres (finer axis) at the raster's centre
     scale: Optional[Tuple[Tuple[float, float], ...]]  # per band (lo, hi) -> (0, 255); None: uint8
-    bounds_lonlat: BBox  # footprint bounds (west, south, east, north) in EPSG:4326 degrees
+    bounds_lonlat: BBox  # footprint (west, south, east, north), EPSG:4326 degrees, geo's convention
     valid_area_m2: float  # geodesic footprint area x valid fraction of the decimated mask
     valid_fraction: float = 1.0  # valid fraction of the decimated mask
 
@@ -78,22 +79,10 @@ class MosaicInfo:
 # small pure helpers
 
 
-def _ring(width: int, height: int, n: int = _EDGE_PTS) -> Tuple[np.ndarray, np.ndarray]:
-    """Pixel (col, row) points along the raster outline: UL -> UR -> LR -> LL, not closed."""
-    t = np.linspace(0.0, 1.0, n)[:-1]
-    cols = np.concatenate([t * width, np.full_like(t, width), (1 - t) * width, np.zeros_like(t)])
-    rows = np.concatenate([np.zeros_like(t), t * height, np.full_like(t, height), (1 - t) * height])
-    return cols, rows
-
-
 def _outline(info_crs, transform: Affine, width: int, height: int, dst_crs
              ) -> Tuple[np.ndarray, np.ndarray]:
     """The raster outline, densified, in `dst_crs` (non-finite points dropped)."""
-    cols, rows = _ring(width, height)
-    xs, ys = transform @ (cols, rows)
-    ox, oy = geo.transform_xy(xs, ys, info_crs, dst_crs)
-    ok = np.isfinite(ox) & np.isfinite(oy)
-    return ox[ok], oy[ok]
+    return geo.outline(info_crs, transform, width, height, dst_crs)
 
 
 def _extent(info: MosaicInfo, crs) -> BBox:
@@ -242,10 +231,9 @@ def _inspect(src, path: Path, bands: Optional[Sequence[int]]) -> MosaicInfo:
     lons, lats = _outline(crs, transform, src.width, src.height, "EPSG:4326")
     if lons.size == 0:
         raise GeorefError(f"{path}: its outline cannot be converted to lon/lat; check its CRS")
-    footprint = (float(lons.min()), float(lats.min()), float(lons.max()), float(lats.max()))
-    centre = ((footprint[0] + footprint[2]) / 2, (footprint[1] + footprint[3]) / 2)
-    local = geo.utm_crs(*centre)
-    res = min(pixel_size(crs, transform, src.width, src.height, local))
+    footprint = geo.ring_bounds(lons, lats)
+    clon, _ = geo.to_lonlat(*(transform @ (src.width / 2.0, src.height / 2.0)), crs)
+    res = min(pixel_size(crs, transform, src.width, src.height, geo.local_tmerc(float(clon))))
     area = geo.geodesic_area_m2(lons, lats) * fraction
     has_alpha = ColorInterp.alpha in src.colorinterp
     info = MosaicInfo(path=path, crs=crs, transform=transform, width=src.width, height=src.height,
@@ -262,9 +250,14 @@ def _inspect(src, path: Path, bands: Optional[Sequence[int]]) -> MosaicInfo:
 # working CRS, resolution, tile plan
 
 
+def _lonlat_rings(mosaics: Sequence[MosaicInfo]) -> list:
+    return [_outline(m.crs, m.transform, m.width, m.height, "EPSG:4326") for m in mosaics]
+
+
 def working_crs(mosaics: Sequence[MosaicInfo], crs: Optional[str] = None) -> CRS:
-    """The metric CRS tiles are cut in: `crs` when given, else the UTM zone of the inputs' centre
-    (the centre of the union of their lon/lat footprints)."""
+    """The metric CRS tiles are cut in: `crs` when given (checked against the inputs), else
+    `geo.working_crs_for` their outlines: UTM when it fits, polar stereographic beyond UTM's
+    latitudes, a local transverse Mercator otherwise; GeorefError when the inputs are too far apart."""
     if crs is not None:
         try:
             out = CRS.from_user_input(crs)
@@ -274,35 +267,40 @@ def working_crs(mosaics: Sequence[MosaicInfo], crs: Optional[str] = None) -> CRS
             raise InputError(f"--crs {crs!r}: not a projected CRS in metres; use a UTM zone, "
                              "e.g. EPSG:32633")
         if mosaics:
-            _check_area_of_use(out, crs, mosaics)
+            _check_covers(out, crs, mosaics)
         return out
     if not mosaics:
         raise InputError("no input rasters given; pass at least one GeoTIFF or VRT")
-    w = min(m.bounds_lonlat[0] for m in mosaics)
-    s = min(m.bounds_lonlat[1] for m in mosaics)
-    e = max(m.bounds_lonlat[2] for m in mosaics)
-    n = max(m.bounds_lonlat[3] for m in mosaics)
-    out = geo.utm_crs((w + e) / 2, (s + n) / 2)
-    logger.info("working CRS %s (UTM zone of the inputs' centre)", geo.crs_name(out))
+    out = geo.working_crs_for(_lonlat_rings(mosaics))
+    logger.info("working CRS %s", geo.crs_name(out))
     return out
 
 
-def _check_area_of_use(out: CRS, name: str, mosaics: Sequence[MosaicInfo],
-                       margin_deg: float = 6.0) -> None:
-    """A projected CRS far outside its area of use distorts tiles beyond any use: refuse it."""
-    aou = geo.to_pyproj(out).area_of_use
-    if aou is None:
+def _check_covers(out: CRS, name: str, mosaics: Sequence[MosaicInfo]) -> None:
+    """Refuse a --crs whose area of use (pyproj) does not hold the inputs' bounds, unless it distorts
+    them no more than UTM does inside a zone (a UTM zone just across the equator or a zone edge).
+    A CRS without an area of use must keep the automatic rule's scale bound instead."""
+    rings = _lonlat_rings(mosaics)
+    box = geo.union_bounds([geo.ring_bounds(lo, la) for lo, la in rings])
+    lons, lats = np.concatenate([r[0] for r in rings]), np.concatenate([r[1] for r in rings])
+    k_lo, k_hi = geo.scale_range(out, lons, lats)
+    error = max(1.0 - k_lo, k_hi - 1.0)
+    aou_box = geo.area_of_use(out)
+    inputs = f"the inputs ({geo.format_bounds(box)})"
+    if aou_box is not None:
+        if geo.bounds_cover(aou_box, box) or error <= geo.UTM_MAX_SCALE - 1.0:
+            return
+        why = f"its area of use ({geo.format_bounds(aou_box)}) does not cover {inputs}"
+    elif error <= geo.LOCAL_MAX_SCALE - 1.0:
         return
-    w = min(m.bounds_lonlat[0] for m in mosaics)
-    s = min(m.bounds_lonlat[1] for m in mosaics)
-    e = max(m.bounds_lonlat[2] for m in mosaics)
-    n = max(m.bounds_lonlat[3] for m in mosaics)
-    if (w > aou.east + margin_deg or e < aou.west - margin_deg or s > aou.north + margin_deg
-            or n < aou.south - margin_deg):
-        best = geo.crs_name(geo.utm_crs((w + e) / 2, (s + n) / 2))
-        raise GeorefError(f"--crs {name}: inputs do not overlap its area of use "
-                          f"({aou.west:.0f}..{aou.east:.0f} E, {aou.south:.0f}..{aou.north:.0f} N); "
-                          f"leave --crs out or use {best}")
+    else:
+        why = (f"it has no area of use and its scale error over {inputs} reaches {100 * error:.2g} % "
+               f"(more than {100 * (geo.LOCAL_MAX_SCALE - 1):.1f} %)")
+    try:
+        hint = f"leave --crs out (the automatic choice is {geo.crs_name(geo.working_crs_for(rings))})"
+    except GeorefError:
+        hint = "build one pack per area"
+    raise GeorefError(f"--crs {name}: {why}; {hint} or choose a CRS made for this area")
 
 
 def native_gsd(mosaics: Sequence[MosaicInfo], crs) -> float:
@@ -349,10 +347,10 @@ def plan_tiles(mosaics: Sequence[MosaicInfo], crs, gsds: Sequence[float], tile_p
     area = None
     if bounds_lonlat is not None:
         w, s, e, n = bounds_lonlat
-        if not (w < e and s < n):
+        if not (w != e and s < n):  # west > east: across the antimeridian (RFC 7946)
             raise InputError(f"bounds {tuple(bounds_lonlat)} must be west,south,east,north "
-                             "with west < east and south < north")
-        area = transform_bounds("EPSG:4326", crs, w, s, e, n, densify_pts=_EDGE_PTS)
+                             "with west != east and south < north")
+        area = transform_bounds("EPSG:4326", crs, w, s, e, n, densify_pts=geo.EDGE_PTS)
     extents = []
     for m in mosaics:
         x0, y0, x1, y1 = _extent(m, crs)
@@ -395,14 +393,27 @@ def _to_uint8(data: np.ndarray, scale: Optional[Tuple[Tuple[float, float], ...]]
     return out
 
 
+def _source_crs(m: MosaicInfo) -> CRS:
+    """The raster's CRS for the warper. GDAL maps each working-CRS pixel back to lon/lat in
+    -180..180, so a lon/lat raster stored beyond that (170..190, 0..360) would lose its part
+    past 180 deg: such a raster gets its CRS with longitudes wrapped around its own centre."""
+    if not m.crs.is_geographic:
+        return m.crs
+    xs, _ = m.transform @ (np.array([0, m.width, m.width, 0]), np.array([0, 0, m.height, m.height]))
+    if xs.min() >= -180.0 and xs.max() <= 180.0:
+        return m.crs
+    return geo.lon_wrapped(m.crs, float(xs.min() + xs.max()) / 2.0)
+
+
 class TileReader:
     """Reads `TileSpec`s as `Tile`s: each source opened once, one WarpedVRT per (source, level).
 
     A WarpedVRT covers the source's extent on the level's pixel lattice (bilinear resampling, an
     alpha band marking valid pixels: nodata, internal masks, alpha and outside the source all give
-    False). Tiles read the part of their window inside that VRT; the rest is mask False. GDAL's
-    block cache is capped at `GDAL_CACHE_BYTES` while the reader is open. Not thread-safe: use it
-    from one thread at a time (a prefetch worker thread is fine).
+    False; so does NaN in a float raster, nodata tag or not). Tiles read the part of their window
+    inside that VRT; the rest is mask False. GDAL's block cache is capped at `GDAL_CACHE_BYTES`
+    while the reader is open. Not thread-safe: use it from one thread at a time (a prefetch worker
+    thread is fine).
     """
 
     def __init__(self, mosaics: Sequence[MosaicInfo], crs, gsds: Sequence[float], tile_px: int):
@@ -447,7 +458,7 @@ class TileReader:
             row0, row1 = math.floor(-y1 / g) - 1, math.ceil(-y0 / g) + 1
             alpha = [i + 1 for i, c in enumerate(src.colorinterp) if c == ColorInterp.alpha]
             vrt = self._stack.enter_context(WarpedVRT(
-                src, src_crs=m.crs, src_transform=m.transform, crs=self.crs,
+                src, src_crs=_source_crs(m), src_transform=m.transform, crs=self.crs,
                 transform=Affine(g, 0.0, col0 * g, 0.0, -g, -row0 * g),
                 width=col1 - col0, height=row1 - row0, resampling=Resampling.bilinear,
                 add_alpha=not alpha))
@@ -481,6 +492,8 @@ class TileReader:
                 raise RasterReadError(f"{m.path}: read failed for tile {spec.index} ({_why(exc)}); "
                                       "the file may be damaged, re-copy it") from None
             valid = data[3] > 0
+            if data.dtype.kind == "f":  # NaN is invalid even without a nodata tag
+                valid &= np.isfinite(data[:3]).all(axis=0)
             rgb = _to_uint8(data[:3], m.scale)
             rgb[:, ~valid] = 0
             sl = (slice(rr0 - r0, rr1 - r0), slice(cc0 - c0, cc1 - c0))

@@ -328,13 +328,14 @@ def test_changed_settings_start_the_partial_over(mosaic, reference, tmp_path, ca
 
 # -- real GeoTIFFs -----------------------------------------------------------------------------
 
-SHARED = {  # file -> (bands, working CRS EPSG, min tiles)
-    "landsat7_rgb_epsg32618_300m.tif": (None, 32618, 10),
-    "neon_osbs_epsg32617_0.1m.tif": (None, 32617, 4),
-    "pix4d_bali_rgba_epsg32750_0.35m.tif": (None, 32750, 10),
-    "rgbn_epsg32618_5m.tif": (None, 32618, 5),
-    "usgs_hro_colorado_epsg26913_0.15m.tif": (None, 32613, 2),
-    "web_epsg3857.tif": ([1, 1, 1], 32618, 5),
+SHARED = {  # file -> (bands, working CRS name (prefix), min tiles)
+    # 79.0..76.6 W: 4 deg west of UTM 18's meridian, k = 1.0016 there: a local transverse Mercator
+    "landsat7_rgb_epsg32618_300m.tif": (None, "+proj=tmerc +lat_0=0 +lon_0=-77.8 ", 10),
+    "neon_osbs_epsg32617_0.1m.tif": (None, "EPSG:32617", 4),
+    "pix4d_bali_rgba_epsg32750_0.35m.tif": (None, "EPSG:32750", 10),
+    "rgbn_epsg32618_5m.tif": (None, "EPSG:32618", 5),
+    "usgs_hro_colorado_epsg26913_0.15m.tif": (None, "EPSG:32613", 2),
+    "web_epsg3857.tif": ([1, 1, 1], "EPSG:32618", 5),
 }
 
 
@@ -344,14 +345,14 @@ def test_every_shared_geotiff_builds(shared_data, tmp_path):
     names = sorted(p.name for p in folder.glob("*.tif"))
     assert set(SHARED) <= set(names), names
     for name in names:
-        bands, epsg, min_tiles = SHARED.get(name, (None, None, 1))
+        bands, crs, min_tiles = SHARED.get(name, (None, None, 1))
         pack = build([folder / name], tmp_path / f"{name}.h5", tile_px=256, bands=bands, threads=1,
                      progress=False)
         assert verify(pack) == [], name
         with Pack(pack) as p:
             assert len(p) >= min_tiles, (name, len(p))
-            if epsg is not None:
-                assert p.crs.to_epsg() == epsg, name
+            if crs is not None:
+                assert p.manifest["crs"].startswith(crs), name
             assert p.manifest["inputs"][0]["sha256"] and p.manifest["area_km2"] > 0
             rgb = p.tile(int(np.argmax(p.valid()))).array
             assert rgb.std() > 2, name  # real imagery, not a blank fill

@@ -332,8 +332,11 @@ def test_error_unreadable_and_missing(tmp_path):
 
 
 def test_working_crs_override_and_errors(make_geotiff):
-    m = open_mosaic(make_geotiff(size=(64, 64)))
-    assert working_crs([m], "EPSG:32634").to_epsg() == 32634
+    m = open_mosaic(make_geotiff(size=(64, 64)))  # 15 E, 45.2 N
+    assert working_crs([m], "EPSG:3035").to_epsg() == 3035  # ETRS89 Europe LAEA covers it
+    # a neighbouring UTM zone: outside its area of use and 0.23 % off scale there
+    with pytest.raises(GeorefError, match=r"--crs EPSG:32634: its area of use \(18\.0000\.\.24"):
+        working_crs([m], "EPSG:32634")
     with pytest.raises(InputError, match="projected CRS in metres"):
         working_crs([m], "EPSG:4326")
     with pytest.raises(InputError, match="not a CRS"):
