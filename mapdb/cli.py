@@ -163,6 +163,7 @@ def _conf_option(text: str | None) -> dict:
               help="fixes.csv to write (as the flight goes).")
 @click.option("--geojson", type=click.Path(path_type=Path), default=None, help="Also write a GeoJSON track.")
 @click.option("--kml", type=click.Path(path_type=Path), default=None, help="Also write a KML track.")
+@click.option("--gpx", type=click.Path(path_type=Path), default=None, help="Also write a GPX track.")
 @click.option("--top-k", type=click.IntRange(min=1), default=None,
               help="Candidates verified per frame (1 = the paper).")
 @click.option("--gsd", type=click.FloatRange(min=0, min_open=True), default=None,
@@ -191,7 +192,7 @@ def _conf_option(text: str | None) -> dict:
 @overwrite_opt
 @clean_errors(interrupted="every fix made so far is in the -o fixes.csv; run the same command "
               "with --resume to continue")
-def query(pack, flight, fixes, geojson, kml, top_k, gsd, min_inliers, rotations, sweep, coarse,
+def query(pack, flight, fixes, geojson, kml, gpx, top_k, gsd, min_inliers, rotations, sweep, coarse,
           head, weights, conf_text, resume, profile, threads, device, overwrite):
     """Localize every frame of FLIGHT (a folder of photos or a flight CSV) against PACK.
 
@@ -208,9 +209,123 @@ def query(pack, flight, fixes, geojson, kml, top_k, gsd, min_inliers, rotations,
                                       rotations=rotations, sweep=sweep, coarse=coarse, head=head,
                                       weights=weights).items() if v is not None}
     conf = QueryConf.from_dict({**_conf_option(conf_text), **options})
-    result = run_query(pack, flight, fixes, geojson=geojson, kml=kml, conf=conf, profile=profile,
-                       threads=threads, device=device, overwrite=overwrite, resume=resume)
+    result = run_query(pack, flight, fixes, geojson=geojson, kml=kml, gpx=gpx, conf=conf,
+                       profile=profile, threads=threads, device=device, overwrite=overwrite,
+                       resume=resume)
     click.echo(format_summary(result, profile=profile))
+
+
+# -- mapdb run: live mode ----------------------------------------------------------------------
+def _latlon_alt(text: str | None) -> tuple | None:
+    if text is None:
+        return None
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) not in (2, 3) or not (-90 <= vals[0] <= 90 and -180 <= vals[1] <= 180):
+        raise click.BadParameter(f"expected LAT,LON[,ALT_AMSL_M] in degrees, got {text!r}",
+                                 param_hint="--origin")
+    return (vals[0], vals[1], vals[2] if len(vals) == 3 else 0.0)
+
+
+def _messages(text: str) -> tuple:
+    return tuple(m.strip().lower() for m in text.split(",") if m.strip())
+
+
+@main.command("run")
+@click.argument("pack", type=click.Path(path_type=Path))
+@click.option("--source", required=True, help="A folder being written to, a video file (played "
+              "at its real rate), or a camera / stream OpenCV opens (/dev/video0, rtsp://...).")
+@click.option("--fixes", "fixes", type=click.Path(path_type=Path), default=None,
+              help="Also write fixes.csv as the fixes come.")
+@click.option("--geojson", type=click.Path(path_type=Path), default=None, help="GeoJSON track at the end.")
+@click.option("--kml", type=click.Path(path_type=Path), default=None, help="KML track at the end.")
+@click.option("--gpx", type=click.Path(path_type=Path), default=None, help="GPX track at the end.")
+@click.option("--stats", "stats_path", type=click.Path(path_type=Path), default=None,
+              help="JSON of every frame's capture -> output latency and the summary.")
+@click.option("--mavlink", "mavlink_address", default=None, help="Send each fix to an autopilot: "
+              "any pymavlink connection string (udpout:HOST:PORT, udpin:IP:PORT, tcp:HOST:PORT, "
+              "/dev/ttyACM0,921600).")
+@click.option("--mavlink-message", "mavlink_messages", default="gps_input", show_default=True,
+              help="Comma-separated: gps_input, odometry, vision_position_estimate.")
+@click.option("--mavlink-frame", type=click.Choice(["frd", "ned"]), default="frd",
+              show_default=True, help="ODOMETRY frame_id: MAV_FRAME_LOCAL_FRD (ArduPilot, PX4) or "
+              "MAV_FRAME_LOCAL_NED (PX4); axes north-aligned either way.")
+@click.option("--mavlink-sysid", type=click.IntRange(1, 255), default=1, show_default=True,
+              help="Our MAVLink system id (a companion computer uses the autopilot's).")
+@click.option("--origin", "origin_text", default=None, help="LAT,LON[,ALT_AMSL] of the local "
+              "frame for ODOMETRY / VISION (default: the autopilot's origin, else the first fix).")
+@click.option("--ground-amsl", type=float, default=None,
+              help="Height of the map surface above MSL, m: makes GPS_INPUT / GGA 3D.")
+@click.option("--mount", type=click.Choice(["gimbal", "fixed"]), default="gimbal",
+              show_default=True, help="Camera on a nadir gimbal (heading from the autopilot) or "
+              "fixed to the body (its whole attitude).")
+@click.option("--camera-yaw", type=float, default=0.0, show_default=True,
+              help="Heading of the image top relative to the vehicle's nose, degrees clockwise.")
+@click.option("--no-priors", is_flag=True, help="Do not use the autopilot's attitude and "
+              "altitude as frame priors.")
+@click.option("--nmea", default=None, help="Also send NMEA GGA + RMC: udp:HOST:PORT or a serial "
+              "port /dev/ttyUSB0[:BAUD].")
+@click.option("--hfov", type=click.FloatRange(0, 180, min_open=True, max_open=True), default=None,
+              help="Horizontal field of view, degrees (fills or overrides the frames').")
+@click.option("--focal-px", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Focal length in pixels of the full frame (fills or overrides).")
+@click.option("--alt", "alt_m", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Height above the map, m, for frames neither their metadata nor the "
+              "autopilot tells.")
+@click.option("--existing", is_flag=True, help="Folder source: also localize the files already "
+              "there at the start.")
+@click.option("--keep-all", is_flag=True, help="Localize every frame (a replay) instead of "
+              "dropping to the newest when frames come faster.")
+@click.option("--stop-after-idle", "idle_stop_s", type=click.FloatRange(min=0), default=None,
+              help="Folder source: stop after this many seconds without a new file.")
+@click.option("--max-frames", type=click.IntRange(min=1), default=None,
+              help="Stop after localizing this many frames.")
+@click.option("--top-k", type=click.IntRange(min=1), default=None,
+              help="Candidates verified per frame (1 = the paper).")
+@click.option("--weights", type=click.Path(path_type=Path), default=None,
+              help="Backbone weights file, for packs built with user-supplied weights (DINOv2).")
+@click.option("--conf", "conf_text", default=None,
+              help="More query settings as a JSON object or JSON file (see mapdb/query/conf.py).")
+@click.option("--profile", is_flag=True, help="Per-stage milliseconds in --fixes.")
+@threads_opt
+@device_opt
+@overwrite_opt
+@clean_errors(interrupted="the outputs hold every fix made before the stop")
+def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
+            mavlink_messages, mavlink_frame, mavlink_sysid, origin_text, ground_amsl, mount,
+            camera_yaw, no_priors, nmea, hfov, focal_px, alt_m, existing, keep_all, idle_stop_s,
+            max_frames, top_k, weights, conf_text, profile, threads, device, overwrite):
+    """Localize frames as they arrive from SOURCE and send each fix on (MAVLink, NMEA).
+
+    Frames that arrive faster than the localizer keeps up are dropped (the newest wins); every
+    fix's capture -> output latency is logged (-v) and summarized at the end. Ctrl-C stops.
+
+    \b
+    Examples:
+      $ mapdb run area.h5 --source /mnt/camera/ --mavlink udpout:127.0.0.1:14550 --hfov 82
+      $ mapdb run area.h5 --source rtsp://192.168.1.10/live --mavlink /dev/ttyAMA0,921600
+      $ mapdb run area.h5 --source flight.mp4 --alt 120 --hfov 70 --gpx track.gpx --nmea udp:127.0.0.1:10110
+    """
+    from mapdb.link import CameraOptions, MavlinkOptions, format_summary
+    from mapdb.link import run as run_live
+    from mapdb.query import QueryConf
+
+    options = {k: v for k, v in dict(top_k=top_k, weights=weights).items() if v is not None}
+    conf = QueryConf.from_dict({**_conf_option(conf_text), **options})
+    mav = None
+    if mavlink_address is not None:
+        mav = MavlinkOptions(mavlink_address, messages=_messages(mavlink_messages),
+                             frame=mavlink_frame, sysid=mavlink_sysid,
+                             origin=_latlon_alt(origin_text), mount=mount,
+                             camera_yaw_deg=camera_yaw, priors=not no_priors)
+    result = run_live(pack, source, conf=conf, camera=CameraOptions(hfov, focal_px, alt_m),
+                      mavlink=mav, nmea=nmea, ground_amsl_m=ground_amsl, fixes_path=fixes,
+                      geojson=geojson, kml=kml, gpx=gpx, stats_path=stats_path, profile=profile,
+                      keep_all=keep_all, existing=existing, idle_stop_s=idle_stop_s,
+                      max_frames=max_frames, threads=threads, device=device, overwrite=overwrite)
+    click.echo(format_summary(result.summary))
 
 
 @main.command("eval")

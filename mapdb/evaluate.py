@@ -110,6 +110,23 @@ def ground_truth(flight: Path) -> dict[str, tuple[float, float]]:
     return truth
 
 
+def flight_times(flight: Path) -> dict[str, float]:
+    """{frame name: seconds} of the frames of a flight that carry a timestamp (ISO 8601; a time
+    without a zone is read as UTC, which is harmless: only differences are used)."""
+    from datetime import datetime, timezone
+
+    from mapdb.flightlog import read_flight
+
+    out = {}
+    for f in read_flight(Path(flight)):
+        try:
+            d = datetime.fromisoformat(str(f.timestamp).replace("Z", "+00:00"))
+        except ValueError:
+            continue
+        out[f.name] = (d if d.tzinfo else d.replace(tzinfo=timezone.utc)).timestamp()
+    return out
+
+
 def _flight_gt_tiles(flight: Path) -> dict[str, frozenset]:
     """Optional `gt_tile` column of a flight CSV (folders have none)."""
     flight = Path(flight)
@@ -337,6 +354,13 @@ def evaluate_files(fixes_csv: PathLike, flights: list[Path], json_out: Optional[
             rows = [r for r in fixes if str(r.get("image", "")) in own]
             per[str(fl)] = metrics(frame_errors(rows, truths[fl], tiles[fl]), rows)
         result["per_flight"] = per
+    if plots_dir is not None:
+        times: dict[str, float] = {}
+        for fl in flights:
+            times.update(flight_times(fl))
+        names = _match_names([p["image"] for p in per_frame], times)
+        for p in per_frame:
+            p["t_s"] = times.get(names.get(p["image"], ""))
     result["plots"] = [str(p) for p in plot(per_frame, Path(plots_dir), map_path)] \
         if plots_dir is not None else []
     result["frames"] = per_frame
@@ -412,161 +436,254 @@ def markdown_table(results: dict[str, dict[str, dict]], flights: list[str]) -> s
 
 
 # ---------------------------------------------------------------------------------------- plots
-def _map_background(map_path: Path, lons: np.ndarray, lats: np.ndarray, max_px: int = 1200):
-    """(rgb, extent, to_xy) for the map around the track, decimated, or None when unreadable.
+PLOT_MAX_PX = 1400  # longest side of the imagery drawn under the tracks
+COLOURS = {"ok": "#2ca02c", "mid": "#ff7f0e", "drift": "#d62728", "nofix": "#e377c2",
+           "truth": "#1f77b4"}
 
-    extent is in the map's CRS (lon/lat when geographic); to_xy maps lon/lat arrays into it.
-    """
-    import rasterio
-    from pyproj import Transformer
-    from rasterio.windows import Window, from_bounds
 
+def _is_pack(path: Path) -> bool:
     try:
-        src = rasterio.open(map_path)
-    except Exception as exc:  # a pack (HDF5) or unreadable file: plot without imagery
+        with open(path, "rb") as f:
+            return f.read(8) == b"\x89HDF\r\n\x1a\n"
+    except OSError:
+        return False
+
+
+def _plot_crs(map_path: Optional[Path], lon: float, lat: float):
+    """The metric CRS the track is drawn in: the pack's or GeoTIFF's when projected (its imagery
+    then needs no warp), else the UTM zone at the track."""
+    from mapdb.geo import is_metric, utm_crs
+
+    if map_path is not None:
+        try:
+            if _is_pack(map_path):
+                from mapdb.pack import Pack
+
+                with Pack(map_path) as pk:
+                    return pk.crs
+            import rasterio
+
+            with rasterio.open(map_path) as src:
+                if src.crs is not None and is_metric(src.crs):
+                    return src.crs
+        except Exception as exc:  # unreadable: drawn without imagery (said by _background)
+            logger.debug("%s: %s", map_path, exc)
+    return utm_crs(lon, lat)
+
+
+def _pack_background(path: Path, view: tuple):
+    """(rgb, (left, right, bottom, top)) of the pack's finest tiles over `view` (its CRS)."""
+    import cv2
+    from affine import Affine
+
+    from mapdb.pack import Pack
+
+    x0, x1, y0, y1 = view
+    with Pack(path) as pk:
+        b, lv = pk.bounds(), pk.levels_col()
+        best = int(np.argmin(pk.levels))
+        ids = np.flatnonzero((lv == best) & (b[:, 0] < x1) & (b[:, 2] > x0) & (b[:, 1] < y1)
+                             & (b[:, 3] > y0))
+        if not len(ids):
+            return None
+        res = max((x1 - x0) / PLOT_MAX_PX, pk.levels[best])
+        w, h = max(1, int(round((x1 - x0) / res))), max(1, int(round((y1 - y0) / res)))
+        canvas = np.full((h, w, 3), 255, np.uint8)
+        to_canvas = ~Affine(res, 0, x0, 0, -res, y1)
+        for i in ids:
+            t = pk.tile(int(i))
+            c0, r0 = to_canvas @ (t.transform.c, t.transform.f)
+            side = t.spec.size * t.transform.a / res
+            size = max(1, int(round(side)))
+            img = cv2.resize(t.array, (size, size), interpolation=cv2.INTER_AREA)
+            m = cv2.resize(t.mask.astype(np.uint8), (size, size), interpolation=cv2.INTER_NEAREST)
+            c0, r0 = int(round(c0)), int(round(r0))
+            ca, ra, cb, rb = max(c0, 0), max(r0, 0), min(c0 + size, w), min(r0 + size, h)
+            if ca >= cb or ra >= rb:
+                continue
+            sub, keep = img[ra - r0:rb - r0, ca - c0:cb - c0], m[ra - r0:rb - r0, ca - c0:cb - c0] > 0
+            canvas[ra:rb, ca:cb][keep] = sub[keep]
+    return canvas, (x0, x0 + w * res, y1 - h * res, y1)
+
+
+def _tiff_background(path: Path, crs, view: tuple):
+    """(rgb, extent) of a GeoTIFF over `view`, warped to `crs` when the file is in another."""
+    import rasterio
+    from rasterio.vrt import WarpedVRT
+    from rasterio.windows import from_bounds
+
+    x0, x1, y0, y1 = view
+    with rasterio.open(path) as raw:
+        if raw.crs is None:
+            logger.warning("%s has no CRS; plotting without imagery", path)
+            return None
+        src = raw if raw.crs == crs else WarpedVRT(raw, crs=crs)
+        with src:
+            win = from_bounds(x0, y0, x1, y1, src.transform)
+            scale = max(win.width, win.height) / PLOT_MAX_PX
+            shape = (max(1, int(win.height / max(scale, 1))), max(1, int(win.width / max(scale, 1))))
+            bands = [1, 2, 3] if src.count >= 3 else [1]
+            arr = src.read(bands, window=win, out_shape=(len(bands),) + shape, boundless=True,
+                           masked=True)
+    rgb = np.moveaxis(arr.filled(0).astype(np.float32), 0, -1)
+    if rgb.shape[-1] == 1:
+        rgb = np.repeat(rgb, 3, axis=-1)
+    if arr.dtype != np.uint8:
+        valid = rgb[~np.moveaxis(np.ma.getmaskarray(arr), 0, -1)]
+        lo, hi = np.percentile(valid, (2, 98)) if valid.size else (0, 1)
+        rgb = (rgb - lo) / max(hi - lo, 1e-9) * 255
+    rgb = np.clip(rgb, 0, 255).astype(np.uint8)
+    rgb[np.moveaxis(np.ma.getmaskarray(arr), 0, -1).all(-1)] = 255  # outside the map: white
+    return rgb, (x0, x1, y0, y1)
+
+
+def _background(map_path: Path, crs, view: tuple):
+    """Imagery under the tracks, or None (logged) when the map is unreadable or elsewhere."""
+    try:
+        bg = _pack_background(map_path, view) if _is_pack(map_path) else \
+            _tiff_background(map_path, crs, view)
+    except Exception as exc:  # a corrupt pack or raster: the plot still comes
         logger.warning("%s: cannot draw it under the tracks (%s); plotting without imagery",
                        map_path, str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
         return None
-    with src:
-        if src.crs is None:
-            logger.warning("%s has no CRS; plotting without imagery", map_path)
-            return None
-        tr = Transformer.from_crs("EPSG:4326", src.crs, always_xy=True)
-        xs, ys = tr.transform(lons, lats)
-        to_xy = (lambda lo, la: tr.transform(lo, la))
-        if not len(xs):
-            win = Window(0, 0, src.width, src.height)
-        else:
-            pad = max(np.ptp(xs), np.ptp(ys), 1e-9) * 0.15 + 1e-9
-            win = from_bounds(min(xs) - pad, min(ys) - pad, max(xs) + pad, max(ys) + pad,
-                              src.transform)
-            win = win.intersection(Window(0, 0, src.width, src.height)) \
-                if _overlaps(win, src) else None
-            if win is None:
-                logger.warning("%s does not cover the track; plotting without imagery", map_path)
-                return None
-        win = win.round_offsets().round_lengths()
-        scale = max(win.width, win.height) / max_px
-        shape = (max(1, int(win.height / max(scale, 1))), max(1, int(win.width / max(scale, 1))))
-        bands = [1, 2, 3] if src.count >= 3 else [1]
-        arr = src.read(bands, window=win, out_shape=(len(bands),) + shape).astype(np.float32)
-        arr = np.moveaxis(arr, 0, -1)
-        if arr.shape[-1] == 1:
-            arr = np.repeat(arr, 3, axis=-1)
-        if src.dtypes[0] != "uint8":
-            lo, hi = np.percentile(arr, (2, 98))
-            arr = (arr - lo) / max(hi - lo, 1e-9) * 255
-        rgb = np.clip(arr, 0, 255).astype(np.uint8)
-        left, bottom, right, top = rasterio.windows.bounds(win, src.transform)
-        return rgb, (left, right, bottom, top), to_xy, src.crs.is_geographic
+    if bg is None:
+        logger.warning("%s does not cover the track; plotting without imagery", map_path)
+    return bg
 
 
-def _overlaps(win, src) -> bool:
-    return (win.col_off < src.width and win.row_off < src.height
-            and win.col_off + win.width > 0 and win.row_off + win.height > 0)
+def _view(xs: np.ndarray, ys: np.ndarray) -> tuple:
+    """A square (x0, x1, y0, y1) around the points with a margin (a straight leg gets room)."""
+    xs, ys = xs[np.isfinite(xs)], ys[np.isfinite(ys)]
+    cx, cy = (xs.min() + xs.max()) / 2, (ys.min() + ys.max()) / 2
+    half = max(np.ptp(xs), np.ptp(ys), 40.0) * 0.6 + 20.0
+    return cx - half, cx + half, cy - half, cy + half
 
 
-def plot(per_frame: list[dict], out_dir: PathLike,
-         map_path: Optional[PathLike] = None) -> list[Path]:
-    """Write track.png (estimated vs true track, over the map when given), error_cdf.png and
-    error_along_track.png to out_dir; returns their paths. Works for empty or fix-less records."""
-    import matplotlib
+def _track_plot(per_frame: list[dict], err: np.ndarray, map_path: Optional[Path], plt):
+    from mapdb.geo import crs_name, from_lonlat
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import MaxNLocator
-
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    n = len(per_frame)
-    err = np.array([np.nan if p.get("error_m") is None else p["error_m"] for p in per_frame], float)
     fixed = ~np.isnan(err)
     gt_lon = np.array([p["gt_lon"] for p in per_frame], float)
     gt_lat = np.array([p["gt_lat"] for p in per_frame], float)
     est_lon = np.array([p["est_lon"] if f else np.nan for f, p in zip(fixed, per_frame)], float)
     est_lat = np.array([p["est_lat"] if f else np.nan for f, p in zip(fixed, per_frame)], float)
-    paths = []
-
-    # track
-    fig, ax = plt.subplots(figsize=(8, 8))
-    bg = _map_background(Path(map_path), np.concatenate([gt_lon, est_lon[fixed]]),
-                         np.concatenate([gt_lat, est_lat[fixed]])) if map_path else None
+    fig, ax = plt.subplots(figsize=(8.5, 8.5))
+    crs = _plot_crs(map_path, float(np.mean(gt_lon)), float(np.mean(gt_lat)))
+    gx, gy = (np.asarray(v, float) for v in from_lonlat(gt_lon, gt_lat, crs))
+    ex, ey = (np.asarray(v, float) for v in from_lonlat(np.where(fixed, est_lon, gt_lon),
+                                                         np.where(fixed, est_lat, gt_lat), crs))
+    ex, ey = np.where(fixed, ex, np.nan), np.where(fixed, ey, np.nan)
+    view = _view(np.concatenate([gx, ex]), np.concatenate([gy, ey]))
+    ox, oy = round(view[0] / 10) * 10, round(view[2] / 10) * 10  # axes: metres from here
+    bg = _background(Path(map_path), crs, view) if map_path else None
     if bg is not None:
-        rgb, extent, to_xy, geographic = bg
-        ax.imshow(rgb, extent=extent, origin="upper", interpolation="bilinear")
-        gx, gy = (np.asarray(v, float) for v in to_xy(gt_lon, gt_lat))
-        ex, ey = (np.asarray(v, float) for v in to_xy(np.where(fixed, est_lon, gt_lon),
-                                                      np.where(fixed, est_lat, gt_lat)))
-        ex, ey = np.where(fixed, ex, np.nan), np.where(fixed, ey, np.nan)
-        ax.set_xlabel("lon" if geographic else "x (m, map CRS)")
-        ax.set_ylabel("lat" if geographic else "y (m, map CRS)")
-    else:
-        gx, gy, ex, ey = gt_lon, gt_lat, est_lon, est_lat
-        ax.set_xlabel("lon")
-        ax.set_ylabel("lat")
-    if n:
-        ax.plot(gx, gy, "-", color="white" if bg else "black", lw=2.5, alpha=0.6)
-        ax.plot(gx, gy, "-", color="tab:blue", lw=1.2, label="true track")
-        with np.errstate(invalid="ignore"):
-            classes = [(fixed & (err < SUCCESS_M), "limegreen", f"fix < {SUCCESS_M:g} m"),
-                       (fixed & (err >= SUCCESS_M) & (err <= DRIFT_M), "orange",
-                        f"{SUCCESS_M:g}-{DRIFT_M:g} m"),
-                       (fixed & (err > DRIFT_M), "red", f"drift > {DRIFT_M:g} m")]
-        for sel, colour, label in classes:
-            if sel.any():
-                ax.plot(np.vstack([gx[sel], ex[sel]]), np.vstack([gy[sel], ey[sel]]), "-",
-                        color=colour, lw=0.6, alpha=0.7)
-                ax.scatter(ex[sel], ey[sel], s=14, color=colour, edgecolors="black",
-                           linewidths=0.3, zorder=3, label=label)
-        if (~fixed).any():
-            ax.scatter(gx[~fixed], gy[~fixed], s=18, marker="x", color="magenta", zorder=3,
-                       label="no fix (true position)")
-        ax.legend(loc="best", fontsize=8)
-        if bg is None:
-            ax.set_aspect(1 / max(math.cos(math.radians(float(np.nanmean(gt_lat)))), 1e-6))
-    else:
-        ax.text(0.5, 0.5, "no frames", ha="center", va="center", transform=ax.transAxes)
-    ax.ticklabel_format(useOffset=False, style="plain")
-    ax.xaxis.set_major_locator(MaxNLocator(5))
-    ax.tick_params(axis="x", labelrotation=20)
-    ax.set_title(f"track: {int(fixed.sum())}/{n} frames fixed")
-    paths.append(_save(fig, out_dir / "track.png", plt))
+        rgb, (l, r, b, t) = bg
+        ax.imshow(rgb, extent=(l - ox, r - ox, b - oy, t - oy), origin="upper",
+                  interpolation="bilinear")
+    ax.plot(gx - ox, gy - oy, "-", color="white", lw=3.5, alpha=0.8)
+    ax.plot(gx - ox, gy - oy, "-", color=COLOURS["truth"], lw=1.6, label="true track")
+    ax.plot(gx[:1] - ox, gy[:1] - oy, "o", ms=9, mfc="none", mec=COLOURS["truth"], mew=2,
+            label="start")
+    with np.errstate(invalid="ignore"):
+        classes = [(fixed & (err < SUCCESS_M), "ok", f"fix, error < {SUCCESS_M:g} m"),
+                   (fixed & (err >= SUCCESS_M) & (err <= DRIFT_M), "mid",
+                    f"fix, {SUCCESS_M:g}-{DRIFT_M:g} m"),
+                   (fixed & (err > DRIFT_M), "drift", f"fix, drift > {DRIFT_M:g} m")]
+    for sel, key, label in classes:
+        if sel.any():
+            ax.plot(np.vstack([gx[sel], ex[sel]]) - ox, np.vstack([gy[sel], ey[sel]]) - oy, "-",
+                    color=COLOURS[key], lw=1.0)
+            ax.scatter(ex[sel] - ox, ey[sel] - oy, s=28, color=COLOURS[key], edgecolors="black",
+                       linewidths=0.5, zorder=3, label=label)
+    if (~fixed).any():
+        ax.scatter(gx[~fixed] - ox, gy[~fixed] - oy, s=40, marker="x", color=COLOURS["nofix"],
+                   linewidths=2, zorder=3, label="no fix (true position)")
+    ax.set_xlim(view[0] - ox, view[1] - ox)
+    ax.set_ylim(view[2] - oy, view[3] - oy)
+    ax.set_aspect("equal")
+    ax.set_xlabel(f"east (m) from x = {ox:.0f}", fontsize=11)
+    ax.set_ylabel(f"north (m) from y = {oy:.0f}", fontsize=11)
+    ax.legend(loc="upper right", fontsize=9, framealpha=0.9)
+    med = np.nanmedian(err) if fixed.any() else float("nan")
+    sub = f", median error {med:.1f} m" if fixed.any() else ""
+    ax.set_title(f"estimated vs true track: {int(fixed.sum())}/{len(per_frame)} frames fixed{sub}"
+                 f"\n{crs_name(crs)}" + ("" if bg is not None else " (no imagery)"), fontsize=11)
+    ax.grid(alpha=0.25)
+    return fig
 
-    # CDF over all frames (frames without a fix never reach 1)
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+
+def _cdf_plot(err: np.ndarray, n: int, plt):
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    fixed = ~np.isnan(err)
     if n and fixed.any():
         e = np.sort(err[fixed])
-        ax.step(np.concatenate([[0], e]), np.arange(len(e) + 1) / n, where="post")
+        ax.step(np.concatenate([[0], e]), np.arange(len(e) + 1) / n, where="post", lw=2,
+                color=COLOURS["truth"], label=f"fixes ({len(e)} of {n} frames)")
+        med = float(np.median(e))
+        ax.axvline(med, color=COLOURS["ok"], lw=1.2, label=f"median {med:.1f} m")
         _metre_axis(ax, "x", float(e[-1]))
+        ax.axhline(len(e) / n, color="grey", lw=0.8, ls=":",
+                   label=f"frames fixed: {len(e) / n:.0%}")
     else:
         ax.text(0.5, 0.5, "no fixes", ha="center", va="center", transform=ax.transAxes)
-    for x in (SUCCESS_M, DRIFT_M):
-        ax.axvline(x, color="grey", ls="--", lw=0.8)
-    ax.set_ylim(0, 1)
-    ax.set_xlabel("error (m)")
-    ax.set_ylabel("fraction of all frames")
-    ax.set_title("error CDF")
+    ax.axvline(SUCCESS_M, color="grey", ls="--", lw=0.8, label=f"{SUCCESS_M:g} m success")
+    ax.axvline(DRIFT_M, color=COLOURS["drift"], ls="--", lw=0.8, label=f"{DRIFT_M:g} m drift")
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("horizontal error (m)", fontsize=11)
+    ax.set_ylabel("fraction of all frames within", fontsize=11)
+    ax.set_title("error CDF (frames without a fix never count as within)", fontsize=11)
+    ax.legend(loc="lower right", fontsize=9)
     ax.grid(alpha=0.3)
-    paths.append(_save(fig, out_dir / "error_cdf.png", plt))
+    return fig
 
-    # error along the track
-    fig, ax = plt.subplots(figsize=(9, 4))
-    idx = np.arange(n)
+
+def _time_plot(per_frame: list[dict], err: np.ndarray, plt):
+    fig, ax = plt.subplots(figsize=(9.5, 4.3))
+    n, fixed = len(per_frame), ~np.isnan(err)
+    ts = [p.get("t_s") for p in per_frame]
+    timed = n > 0 and all(t is not None for t in ts)
+    x = np.array(ts, float) - min(ts) if timed else np.arange(n, dtype=float)
     if n:
-        ax.plot(idx[fixed], err[fixed], ".-", lw=0.6, ms=4, label="error")
+        ax.plot(x[fixed], err[fixed], ".-", lw=0.8, ms=6, color=COLOURS["truth"],
+                label="error of the fix")
         if (~fixed).any():
-            ax.plot(idx[~fixed], np.zeros((~fixed).sum()), "x", color="magenta", label="no fix")
-        ax.legend(loc="best", fontsize=8)
+            ax.plot(x[~fixed], np.zeros((~fixed).sum()), "x", ms=8, mew=2,
+                    color=COLOURS["nofix"], label="no fix")
+        ax.legend(loc="upper right", fontsize=9)
     else:
         ax.text(0.5, 0.5, "no frames", ha="center", va="center", transform=ax.transAxes)
-    for y in (SUCCESS_M, DRIFT_M):
-        ax.axhline(y, color="grey", ls="--", lw=0.8)
+    ax.axhline(SUCCESS_M, color="grey", ls="--", lw=0.8)
+    ax.axhline(DRIFT_M, color=COLOURS["drift"], ls="--", lw=0.8)
     _metre_axis(ax, "y", float(np.nanmax(err)) if fixed.any() else DRIFT_M)
-    ax.set_xlabel("frame")
-    ax.set_ylabel("error (m)")
-    ax.set_title("error along the track")
+    ax.set_xlabel("time since the first frame (s)" if timed else "frame number", fontsize=11)
+    ax.set_ylabel("horizontal error (m)", fontsize=11)
+    ax.set_title("error over the flight (dashed: 25 m success, 50 m drift)", fontsize=11)
     ax.grid(alpha=0.3)
-    paths.append(_save(fig, out_dir / "error_along_track.png", plt))
+    return fig
+
+
+def plot(per_frame: list[dict], out_dir: PathLike,
+         map_path: Optional[PathLike] = None) -> list[Path]:
+    """Write track.png (estimated vs true track in metres, over the pack's or a GeoTIFF's
+    imagery when given), error_cdf.png and error_along_track.png (error over time when the
+    records carry `t_s`, else over frame number) to out_dir; returns their paths. Works for
+    empty or fix-less records."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    err = np.array([np.nan if p.get("error_m") is None else p["error_m"] for p in per_frame], float)
+    if per_frame:
+        fig = _track_plot(per_frame, err, Path(map_path) if map_path else None, plt)
+    else:
+        fig, ax = plt.subplots(figsize=(8.5, 8.5))
+        ax.text(0.5, 0.5, "no frames", ha="center", va="center", transform=ax.transAxes)
+    paths = [_save(fig, out_dir / "track.png", plt),
+             _save(_cdf_plot(err, len(per_frame), plt), out_dir / "error_cdf.png", plt),
+             _save(_time_plot(per_frame, err, plt), out_dir / "error_along_track.png", plt)]
     return paths
 
 
@@ -574,7 +691,7 @@ def _metre_axis(ax, which: str, top: float) -> None:
     """Symlog metres axis (linear below 10 m) with plain tick labels at the usual distances."""
     from matplotlib.ticker import FixedLocator, ScalarFormatter
 
-    ticks = [t for t in (0, 5, 10, 25, 50, 100, 250, 500, 1000, 2500, 5000, 10000, 25000)
+    ticks = [t for t in (0, 1, 2, 5, 10, 25, 50, 100, 250, 500, 1000, 2500, 5000, 10000, 25000)
              if t <= max(top, DRIFT_M) * 1.5]
     axis = ax.xaxis if which == "x" else ax.yaxis
     (ax.set_xscale if which == "x" else ax.set_yscale)("symlog", linthresh=10)

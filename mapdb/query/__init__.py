@@ -68,6 +68,17 @@ class Shot:
 MIN_RECTIFY_DEG = 0.5  # a logged tilt below this is not worth a perspective warp
 
 
+def _shrink(image: np.ndarray, max_side: Optional[int]) -> np.ndarray:
+    import cv2
+
+    h, w = image.shape[:2]
+    if max_side is None or max(h, w) <= max_side:
+        return image
+    s = max_side / max(h, w)
+    return cv2.resize(image, (max(1, round(w * s)), max(1, round(h * s))),
+                      interpolation=cv2.INTER_AREA)
+
+
 def _chw(hwc: np.ndarray):
     import torch
 
@@ -123,11 +134,13 @@ class Localizer:
                     f"or supply the weights it was built with")
 
     # -- one frame ---------------------------------------------------------------------------
-    def localize(self, frame: Frame) -> Fix:
+    def localize(self, frame: Frame, image: Optional[np.ndarray] = None) -> Fix:
+        """The fix of one frame. `image`: its pixels already decoded ((H, W, 3) uint8 RGB, a
+        live video or camera frame), else they are read from `frame.path`."""
         timer = Timer()
         t0 = time.perf_counter()
         try:
-            fix = self._localize(frame, timer)
+            fix = self._localize(frame, timer, image)
         except FrameError as exc:
             fix = Fix(frame.name, exc.status, message=str(exc))
         except (KeyboardInterrupt, MemoryError):
@@ -143,7 +156,7 @@ class Localizer:
         self.observe(frame, fix)
         return fix
 
-    def _localize(self, frame: Frame, timer: Timer) -> Fix:
+    def _localize(self, frame: Frame, timer: Timer, pixels: Optional[np.ndarray] = None) -> Fix:
         from mapdb.query import hypotheses
 
         if frame.status is not None:
@@ -153,7 +166,7 @@ class Localizer:
         plans = hypotheses.scale_plans(frame, c, self.levels, self.tile_px, frame.width or 1) \
             if known else None
         with timer("load"):
-            image = self._load(frame, plans)
+            image = self._load(frame, plans, pixels)
         full_w = frame.width or image.shape[1]
         if plans is None:
             plans = hypotheses.scale_plans(frame, c, self.levels, self.tile_px, full_w)
@@ -186,7 +199,8 @@ class Localizer:
             rectify = prepare.nadir_homography(k, frame.roll_deg, frame.pitch_deg)
         return Shot(frame, image, k, rectify)
 
-    def _load(self, frame: Frame, plans: Optional[list[ScalePlan]]) -> np.ndarray:
+    def _load(self, frame: Frame, plans: Optional[list[ScalePlan]],
+              pixels: Optional[np.ndarray] = None) -> np.ndarray:
         from mapdb import flightlog
 
         max_side = self.conf.decode_max_side
@@ -196,6 +210,8 @@ class Localizer:
             p = plans[0]
             max_side = int(self.conf.fine_max_up * max(frame.width, frame.height or 0)
                            * p.frame_gsd / self.levels[p.level])
+        if pixels is not None:  # decoded already: shrink as the decode would have
+            return _shrink(pixels, max_side)
         return flightlog.load_image(frame, max_side=max_side)
 
     def _try(self, shot: Shot, image_gsd: float, plan: ScalePlan, hyp: YawHypothesis,
@@ -375,18 +391,19 @@ class QueryResult:
 
 
 def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path] = None,
-          kml: Optional[Path] = None, conf: ConfLike = None, profile: bool = False,
-          threads: Optional[int] = None, device: str = "cpu", overwrite: bool = False,
-          resume: bool = False, progress: bool = True) -> QueryResult:
+          kml: Optional[Path] = None, gpx: Optional[Path] = None, conf: ConfLike = None,
+          profile: bool = False, threads: Optional[int] = None, device: str = "cpu",
+          overwrite: bool = False, resume: bool = False, progress: bool = True) -> QueryResult:
     """Localize every frame of `flight` against `pack`; fixes.csv is written as the flight goes
-    (`resume`: keep its rows and continue after them); GeoJSON / KML at the end."""
+    (`resume`: keep its rows and continue after them); GeoJSON / KML / GPX at the end."""
     from mapdb import extract, flightlog
     from mapdb.outputs import check_outputs
-    from mapdb.query.output import write_tracks
+    from mapdb.query.output import utc_times, write_tracks
 
     conf = QueryConf.coerce(conf)  # a bad setting fails here, before any work
     fixes_path = Path(fixes_path)
-    check_outputs({"-o": fixes_path, "--geojson": geojson, "--kml": kml}, [Path(pack), Path(flight)],
+    check_outputs({"-o": fixes_path, "--geojson": geojson, "--kml": kml, "--gpx": gpx},
+                  [Path(pack), Path(flight)],
                   overwrite=overwrite, keep=["-o"] if resume else [])
     extract.set_threads(threads)
     frames = flightlog.read_flight(Path(flight))
@@ -408,7 +425,7 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
                 writer.write(fix)
                 run += 1
         finally:  # interrupted too: the tracks hold every fix made so far
-            write_tracks(writer.rows, geojson, kml)
+            write_tracks(writer.rows, geojson, kml, gpx, utc_times(frames))
     return QueryResult(writer.rows, fixes_path, time.perf_counter() - t0, run)
 
 

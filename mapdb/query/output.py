@@ -14,7 +14,7 @@ import json
 import math
 import os
 from pathlib import Path
-from typing import Iterable, Optional
+from typing import Iterable, Mapping, Optional
 from xml.sax.saxutils import escape
 
 import numpy as np
@@ -149,13 +149,24 @@ def _atomic_write(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
+def _finite(v):
+    """A JSON value OGR/QGIS types cleanly: NaN/inf (not JSON) become null."""
+    return None if isinstance(v, float) and not math.isfinite(v) else v
+
+
+_INT_PROPS = frozenset({"inliers", "tile"})
+
+
 def _props(f: Fix) -> dict:
     keys = ("yaw_deg", "inliers", "score", "tile", "x", "y", "crs", "ms_total", "alt_m",
             "roll_deg", "pitch_deg", "ground_lat", "ground_lon", "sigma_e_m", "sigma_n_m",
             "cov_en_m2", "confidence")
     out = {"image": f.image, "status": f.status.value,
            "position": f.position.value if f.position is not None else None}
-    out.update({k: getattr(f, k) for k in keys})
+    # every property keeps one JSON type across the features (ints stay ints, reals are floats),
+    # so QGIS / OGR give each field one type
+    out.update({k: _finite(float(v) if k not in _INT_PROPS and isinstance(v, int) else v)
+                for k in keys for v in [getattr(f, k)]})
     return out
 
 
@@ -172,7 +183,7 @@ def geojson(fixes: list[Fix]) -> dict:
 
 
 def write_geojson(fixes: list[Fix], path: Path) -> None:
-    _atomic_write(path, json.dumps(geojson(fixes), indent=1))
+    _atomic_write(path, json.dumps(geojson(fixes), indent=1, allow_nan=False))
 
 
 def write_kml(fixes: list[Fix], path: Path) -> None:
@@ -190,12 +201,73 @@ def write_kml(fixes: list[Fix], path: Path) -> None:
                   f"{marks}\n{line}\n</Document></kml>\n")
 
 
+GPX_NS = "http://www.topografix.com/GPX/1/1"
+MAPDB_GPX_NS = "urn:mapdb:gpx:1"  # our trkpt extensions (OGR reads them with GPX_USE_EXTENSIONS)
+
+
+def _gpx_time(unix_s: float) -> str:
+    from datetime import datetime, timezone
+
+    return datetime.fromtimestamp(unix_s, timezone.utc).isoformat(timespec="milliseconds") \
+        .replace("+00:00", "Z")
+
+
+def _gpx_point(f: Fix, when: Optional[float]) -> str:
+    """One trkpt; children in the order GPX 1.1's wptType requires (time, name, desc, ...)."""
+    parts = [f'<trkpt lat="{f.lat:.8f}" lon="{f.lon:.8f}">']
+    if when is not None:
+        parts.append(f"<time>{_gpx_time(when)}</time>")
+    parts.append(f"<name>{escape(f.image)}</name>")
+    sigma = "" if f.sigma_e_m is None or f.sigma_n_m is None else \
+        f", sigma {f.sigma_e_m:.1f} m E / {f.sigma_n_m:.1f} m N"
+    parts.append(f"<desc>inliers {f.inliers}{sigma}</desc>")
+    ext = {"inliers": f.inliers, "yaw_deg": f.yaw_deg, "alt_m": f.alt_m, "sigma_e_m": f.sigma_e_m,
+           "sigma_n_m": f.sigma_n_m, "confidence": f.confidence}
+    ext_xml = "".join(f"<mapdb:{k}>{v}</mapdb:{k}>" for k, v in ext.items()
+                      if v is not None and (not isinstance(v, float) or math.isfinite(v)))
+    parts.append(f"<extensions>{ext_xml}</extensions></trkpt>")
+    return "".join(parts)
+
+
+def utc_times(frames: Iterable) -> dict[str, float]:
+    """{frame name: UNIX seconds} of the frames whose timestamp names its UTC offset (ISO 8601
+    with 'Z' or +hh:mm); a zone-less time (photo EXIF) is left out rather than guessed."""
+    from datetime import datetime
+
+    out = {}
+    for fr in frames:
+        try:
+            d = datetime.fromisoformat(str(fr.timestamp).replace("Z", "+00:00"))
+        except ValueError:
+            continue
+        if d.tzinfo is not None:
+            out[fr.name] = d.timestamp()
+    return out
+
+
+def write_gpx(fixes: list[Fix], path: Path, times: Optional[Mapping[str, float]] = None) -> None:
+    """A GPX 1.1 track of the ok fixes. `times`: image -> capture time (UNIX seconds, UTC) for
+    the points' <time>; points without one have none (GPX times must be UTC, and photo EXIF
+    times are usually local without a zone). No <ele>: a fix's height is above the map, not
+    the geoid."""
+    times = times or {}
+    pts = "\n".join(_gpx_point(f, times.get(f.image)) for f in fixes if f.ok)
+    _atomic_write(path, '<?xml version="1.0" encoding="UTF-8"?>\n'
+                  f'<gpx version="1.1" creator="mapdb" xmlns="{GPX_NS}" '
+                  f'xmlns:mapdb="{MAPDB_GPX_NS}">\n'
+                  "<metadata><name>mapdb track</name></metadata>\n"
+                  f"<trk><name>mapdb track</name><trkseg>\n{pts}\n</trkseg></trk>\n</gpx>\n")
+
+
 def write_tracks(fixes: list[Fix], geojson_path: Optional[Path] = None,
-                 kml_path: Optional[Path] = None) -> None:
+                 kml_path: Optional[Path] = None, gpx_path: Optional[Path] = None,
+                 times: Optional[Mapping[str, float]] = None) -> None:
     if geojson_path is not None:
         write_geojson(fixes, geojson_path)
     if kml_path is not None:
         write_kml(fixes, kml_path)
+    if gpx_path is not None:
+        write_gpx(fixes, gpx_path, times)
 
 
 # -- summary ---------------------------------------------------------------------------------

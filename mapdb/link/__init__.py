@@ -1,0 +1,203 @@
+"""`mapdb run`: localize frames as they arrive and hand every fix to the autopilot.
+
+    source thread (`sources`: folder / video at its real rate / camera or stream)
+      -> FrameSlot (the newest frame waits; older ones are dropped and counted)
+      -> priors (`priors`: the frame's own metadata, then telemetry, then --alt)
+      -> Localizer.localize (mapdb.query)
+      -> outputs: MAVLink (`mavlink`), NMEA (`nmea`), fixes.csv (streamed)
+      -> latency record (`stats`)
+GeoJSON / KML / GPX tracks and the stats JSON are written when the run ends: the source ends,
+`max_frames` are done, or Ctrl-C / SIGTERM (a normal way to stop a live run).
+
+Why a package of its own rather than part of the flight readers: live input differs from a
+recorded flight (no random access, no list of frames up front, a clock that matters), and the
+outputs to an autopilot belong with it; `mapdb.query` stays the batch pipeline.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Mapping, Optional, Sequence, Union
+
+from mapdb.errors import InputError
+from mapdb.link import priors as prior_sources
+from mapdb.link.mavlink import LinkError, MavlinkLink, MavlinkOptions
+from mapdb.link.sources import FrameSlot, LiveFrame, feed, open_source
+from mapdb.link.stats import FrameRecord, format_summary, summary, write_stats
+from mapdb.types import Fix, Frame
+
+__all__ = ["CameraOptions", "LinkError", "MavlinkOptions", "RunResult", "format_summary", "run"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CameraOptions:
+    """Camera facts for frames that do not carry them (same meaning as `mapdb query`'s)."""
+
+    hfov_deg: Optional[float] = None  # overrides the frames' field of view
+    focal_px: Optional[float] = None  # ... or their focal length, pixels of the full frame
+    alt_m: Optional[float] = None  # height above the map when neither frame nor telemetry says
+
+    def __post_init__(self) -> None:
+        if self.hfov_deg is not None and self.focal_px is not None:
+            raise InputError("give --hfov or --focal-px, not both")
+
+    def apply(self, frame: Frame) -> Frame:
+        if self.hfov_deg is not None:
+            return replace(frame, hfov_deg=self.hfov_deg, focal_px=None)
+        if self.focal_px is not None:
+            return replace(frame, focal_px=self.focal_px, hfov_deg=None)
+        return frame
+
+
+@dataclass
+class RunResult:
+    fixes: list[Fix]
+    records: list[FrameRecord]
+    summary: dict
+    interrupted: bool  # ended by Ctrl-C / SIGTERM
+
+
+class _Outputs:
+    """Where each fix goes as soon as it is made."""
+
+    def __init__(self, mavlink: Optional[MavlinkOptions], nmea: Optional[str],
+                 fixes_path: Optional[Path], profile: bool, ground_amsl_m: Optional[float]):
+        from mapdb.link.nmea import NmeaOut
+        from mapdb.query.output import FixWriter
+
+        self.mav = self.nmea = self.writer = None
+        try:
+            if mavlink is not None:
+                self.mav = MavlinkLink(mavlink)
+            if nmea is not None:
+                acc = mavlink.unknown_accuracy_m if mavlink is not None else 25.0
+                self.nmea = NmeaOut(nmea, acc, ground_amsl_m)
+            if fixes_path is not None:
+                self.writer = FixWriter(Path(fixes_path), profile)
+        except BaseException:
+            self.close()
+            raise
+
+    def send(self, fix: Fix, capture_s: float, height_m: Optional[float]) -> list[str]:
+        sent = self.mav.send(fix, capture_s, height_m) if self.mav is not None else []
+        if self.nmea is not None and self.nmea.send(fix, capture_s):
+            sent.append("nmea")
+        if self.writer is not None:
+            self.writer.write(fix)
+        return sent
+
+    def close(self) -> None:
+        for out in (self.mav, self.nmea, self.writer):
+            if out is not None:
+                out.close()
+
+
+def _one(loc, lf: LiveFrame, outs: _Outputs, sources: Sequence, camera: CameraOptions):
+    """Localize one live frame and send its fix: (Fix, FrameRecord)."""
+    start = time.time()
+    frame = prior_sources.fill(camera.apply(lf.frame), lf, sources)
+    fix = loc.localize(frame, lf.image)
+    t_fix = time.time()
+    sent = outs.send(fix, lf.capture_s, frame.alt_agl_m)
+    out = time.time()
+    rec = FrameRecord(fix.image, fix.status.value, lf.seq, lf.capture_s, start, out,
+                      round(1000 * (t_fix - start), 1), round(1000 * (out - t_fix), 2), sent,
+                      outs.mav.gps_offset_m(fix, lf.capture_s) if outs.mav is not None else None)
+    if fix.ok:
+        acc = "" if fix.sigma_e_m is None else f" +-{max(fix.sigma_e_m, fix.sigma_n_m):.1f} m"
+        logger.info("%s: ok %.7f, %.7f%s, latency %.0f ms (%s)", fix.image, fix.lat, fix.lon, acc,
+                    rec.latency_ms, ", ".join(sent) or "no output")
+    else:
+        logger.info("%s: %s %s, latency %.0f ms", fix.image, fix.status, fix.message,
+                    rec.latency_ms)
+    return fix, rec
+
+
+def _loop(loc, src, outs: _Outputs, sources: Sequence, camera: CameraOptions, keep_all: bool,
+          max_frames: Optional[int]):
+    slot, stop = FrameSlot(keep_all), threading.Event()
+    fixes: list[Fix] = []
+    records: list[FrameRecord] = []
+    times: dict[str, float] = {}
+    interrupted, error = False, None
+    feeder = feed(src, slot, stop)
+    try:
+        while max_frames is None or len(records) < max_frames:
+            lf = slot.get()
+            if lf is None:
+                break
+            fix, rec = _one(loc, lf, outs, sources, camera)
+            fixes.append(fix)
+            records.append(rec)
+            times[fix.image] = lf.capture_s
+    except KeyboardInterrupt:
+        interrupted = True
+        logger.info("stopped; writing the outputs")
+    except InputError as exc:  # the source failed: keep what was made, then say why
+        error = exc
+    finally:
+        stop.set()
+        feeder.join(timeout=2.0)
+    return fixes, records, times, slot, interrupted, error
+
+
+def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], Any] = None,
+        camera: CameraOptions = CameraOptions(), mavlink: Optional[MavlinkOptions] = None,
+        nmea: Optional[str] = None, ground_amsl_m: Optional[float] = None,
+        fixes_path: Optional[Path] = None, geojson: Optional[Path] = None,
+        kml: Optional[Path] = None, gpx: Optional[Path] = None, stats_path: Optional[Path] = None,
+        profile: bool = False, keep_all: bool = False, existing: bool = False,
+        idle_stop_s: Optional[float] = None, max_frames: Optional[int] = None,
+        priors: Sequence[prior_sources.PriorFn] = (), threads: Optional[int] = None,
+        device: str = "cpu", overwrite: bool = False) -> RunResult:
+    """Localize the frames of `source` as they arrive (see the module docstring).
+
+    `priors`: extra prior sources (callables LiveFrame -> Frame fields), consulted first.
+    `ground_amsl_m`: the map surface's height above MSL, for MSL altitudes in GPS_INPUT / GGA.
+    `keep_all`: localize every frame (a replay) instead of dropping to the newest.
+    """
+    from mapdb import extract
+    from mapdb.outputs import check_outputs
+    from mapdb.query import Localizer, QueryConf
+    from mapdb.query.output import write_tracks
+
+    conf = QueryConf.coerce(conf)
+    outputs = {"--fixes": fixes_path, "--geojson": geojson, "--kml": kml, "--gpx": gpx,
+               "--stats": stats_path}
+    check_outputs(outputs, [Path(pack)] + ([Path(source)] if Path(source).exists() else []),
+                  overwrite=overwrite)
+    if mavlink is not None and ground_amsl_m is not None:
+        mavlink = replace(mavlink, ground_amsl_m=ground_amsl_m)
+    extract.set_threads(threads)
+    src = open_source(str(source), existing=existing, idle_stop_s=idle_stop_s)
+    try:
+        outs = _Outputs(mavlink, nmea, fixes_path, profile, ground_amsl_m)
+    except BaseException:
+        src.close()
+        raise
+    try:
+        loc = Localizer(pack, conf, device=device)
+        chain = list(priors)
+        if outs.mav is not None and mavlink.priors:
+            chain.append(prior_sources.autopilot_priors(outs.mav.telemetry, mavlink.mount,
+                                                        mavlink.camera_yaw_deg))
+        chain.append(prior_sources.constant_priors(alt_agl_m=camera.alt_m))
+        logger.info("live: %s -> %s", src.name, pack)
+        fixes, records, times, slot, interrupted, error = _loop(loc, src, outs, chain, camera,
+                                                               keep_all, max_frames)
+    finally:
+        outs.close()
+        src.close()
+    s = summary(records, slot.arrived, slot.dropped + src.skipped)
+    write_tracks(fixes, geojson, kml, gpx, times)
+    if stats_path is not None:
+        write_stats(stats_path, records, s)
+    if error is not None:
+        raise error
+    return RunResult(fixes, records, s, interrupted)

@@ -1,0 +1,140 @@
+"""Frame priors for live mode: what telemetry says about a frame at its capture time.
+
+A prior source is a callable `(LiveFrame) -> dict` of `Frame` fields (alt_agl_m, yaw_deg,
+roll_deg, pitch_deg, prior_lat, ...), {} when it knows nothing for that frame. `fill` applies
+them in order: a field the frame already has (its own EXIF) is kept, and each source fills only
+what is still unknown. Sources today:
+
+- the autopilot over MAVLink (`TelemetryBuffer` + `autopilot_priors`): ATTITUDE and
+  GLOBAL_POSITION_INT.relative_alt, nearest in time to the capture, at most `max_age_s` away;
+- fixed options (`--alt`): `constant_priors`.
+
+Telemetry files (a DJI SRT beside the video, a ULog / DataFlash log) plug in the same way once
+the flight readers (`mapdb.flight`) are in: a callable that interpolates the track at
+`LiveFrame.source_time_s` (video) or `capture_s` (a log on the same clock), i.e. what
+`mapdb.flight.video` computes per frame for `mapdb query`.
+
+Vehicle vs camera attitude: the autopilot reports the body's aerospace Euler angles. A camera
+on a gimbal (`mount='gimbal'`, the default) is held at nadir, so only the heading passes on
+(yaw + `camera_yaw_deg`); a camera fixed to the body (`mount='fixed'`) takes the whole body
+attitude through `mapdb.camera.from_aerospace` with the down-looking mount turned by
+`camera_yaw_deg` (the image top's heading relative to the nose, clockwise).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from typing import Any, Callable, Mapping, Optional, Sequence
+
+import numpy as np
+
+from mapdb import camera
+from mapdb.types import Frame
+
+PriorFn = Callable[[Any], Mapping[str, Any]]  # LiveFrame -> Frame fields
+MOUNTS = ("gimbal", "fixed")
+MAX_AGE_S = 0.5  # telemetry further than this from the capture is not this frame's
+
+
+class TelemetryBuffer:
+    """Recent telemetry samples per kind ('attitude', 'altitude', 'gps'), thread-safe: the
+    MAVLink reader adds, the localizer reads the sample nearest a capture time."""
+
+    def __init__(self, keep_s: float = 10.0) -> None:
+        self.keep_s = keep_s
+        self._data: dict[str, deque] = {}
+        self._lock = threading.Lock()
+
+    def add(self, kind: str, values: dict, t: Optional[float] = None) -> None:
+        t = time.time() if t is None else t
+        with self._lock:
+            q = self._data.setdefault(kind, deque())
+            q.append((t, values))
+            while q and q[0][0] < t - self.keep_s:
+                q.popleft()
+
+    def at(self, kind: str, t: float, max_age_s: float = MAX_AGE_S) -> Optional[dict]:
+        """The sample of `kind` nearest to time `t`, None when none is within `max_age_s`."""
+        with self._lock:
+            q = list(self._data.get(kind, ()))
+        if not q:
+            return None
+        ts, vals = min(q, key=lambda s: abs(s[0] - t))
+        return vals if abs(ts - t) <= max_age_s else None
+
+    def latest(self, kind: str) -> Optional[tuple[float, dict]]:
+        with self._lock:
+            q = self._data.get(kind)
+            return q[-1] if q else None
+
+
+def mount_matrix(camera_yaw_deg: float = 0.0) -> np.ndarray:
+    """camera axes -> body axes of a down-looking camera whose image top faces `camera_yaw_deg`
+    clockwise from the nose (0: image top forward)."""
+    c, s = math.cos(math.radians(camera_yaw_deg)), math.sin(math.radians(camera_yaw_deg))
+    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # about body z (down)
+    return rz @ camera.MOUNT_DOWN
+
+
+def camera_attitude(roll_deg: float, pitch_deg: float, yaw_deg: float, mount: str = "gimbal",
+                    camera_yaw_deg: float = 0.0) -> dict:
+    """Frame fields (yaw_deg, roll_deg, pitch_deg; mapdb convention) of the camera from the
+    vehicle's aerospace attitude (degrees); a gimballed camera gets the heading only."""
+    if mount == "gimbal":
+        return {"yaw_deg": (yaw_deg + camera_yaw_deg) % 360.0}
+    r = camera.from_aerospace(yaw_deg, pitch_deg, roll_deg, mount=mount_matrix(camera_yaw_deg))
+    yaw, roll, pitch = camera.attitude(r)
+    return {"yaw_deg": yaw, "roll_deg": roll, "pitch_deg": pitch}
+
+
+def body_attitude(yaw_deg: float, roll_deg: float, pitch_deg: float,
+                  camera_yaw_deg: float = 0.0) -> tuple[float, float, float]:
+    """Vehicle (roll, pitch, yaw) aerospace degrees of a camera fixed to the body at
+    `mount_matrix(camera_yaw_deg)` whose attitude (mapdb convention) is given: the inverse of
+    `camera_attitude(..., mount='fixed')`."""
+    r_cam = camera.camera_to_enu(yaw_deg, roll_deg, pitch_deg)
+    ned_to_enu = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    body = ned_to_enu.T @ r_cam @ mount_matrix(camera_yaw_deg).T  # body -> NED
+    pitch = math.degrees(math.asin(max(-1.0, min(1.0, -body[2, 0]))))
+    roll = math.degrees(math.atan2(body[2, 1], body[2, 2]))
+    yaw = math.degrees(math.atan2(body[1, 0], body[0, 0])) % 360.0
+    return roll, pitch, yaw
+
+
+def autopilot_priors(buf: TelemetryBuffer, mount: str = "gimbal", camera_yaw_deg: float = 0.0,
+                     max_age_s: float = MAX_AGE_S) -> PriorFn:
+    """A prior source from the autopilot's telemetry in `buf` (see the module docstring)."""
+
+    def prior(lf) -> dict:
+        out: dict = {}
+        att = buf.at("attitude", lf.capture_s, max_age_s)
+        if att is not None:
+            out.update(camera_attitude(att["roll_deg"], att["pitch_deg"], att["yaw_deg"], mount,
+                                       camera_yaw_deg))
+        alt = buf.at("altitude", lf.capture_s, max_age_s)
+        if alt is not None and alt["relative_alt_m"] > 0:  # height above home ~ above the map
+            out["alt_agl_m"] = alt["relative_alt_m"]
+        return out
+
+    return prior
+
+
+def constant_priors(**fields: Optional[float]) -> PriorFn:
+    """A prior source giving the same fields for every frame (None ones left out)."""
+    given = {k: v for k, v in fields.items() if v is not None}
+    return lambda lf: given
+
+
+def fill(frame: Frame, lf, sources: Sequence[PriorFn]) -> Frame:
+    """`frame` with each still-unknown field filled from the first source that knows it."""
+    from dataclasses import replace
+
+    missing: dict = {}
+    for src in sources:
+        for k, v in src(lf).items():
+            if v is not None and getattr(frame, k) is None and k not in missing:
+                missing[k] = v
+    return replace(frame, **missing) if missing else frame
