@@ -105,9 +105,12 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
           weights: Optional[Path] = None, index: str = "auto", batch_size: int = 8,
           threads: Optional[int] = None, device: str = "cpu", overwrite: bool = False,
           bounds_lonlat: Optional[tuple] = None, jpeg_quality: int = JPEG_QUALITY,
-          progress: bool = True, pretrained: bool = True) -> Path:
+          progress: bool = True, pretrained: bool = True, dem: Optional[Path] = None,
+          dem_scale: float = 1.0) -> Path:
     """Build `pack` from `inputs`; resumes `pack.partial` when a previous run was interrupted.
 
+    `dem`: a terrain model (any CRS and resolution; values x `dem_scale` = metres) whose heights
+    each tile stores on a small grid, so the query solves camera poses over relief.
     Returns the path of the finished pack.
     """
     from mapdb import extract, geo, tiling
@@ -127,6 +130,12 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     wcrs = tiling.working_crs(mosaics, crs)
     gsds = sorted(gsd) if gsd else [tiling.native_gsd(mosaics, wcrs)]
     specs = tiling.plan_tiles(mosaics, wcrs, gsds, tile_px, overlap, bounds_lonlat)
+    terrain_dem = None
+    if dem is not None:
+        from mapdb import terrain
+
+        terrain_dem = terrain.open_dem(Path(dem), dem_scale)
+        terrain.check_covers(terrain_dem, wcrs, specs)
     model, minfo = extract.load_backbone(preset, weights, device=device, pretrained=pretrained)
     extract.set_threads(threads)
 
@@ -136,7 +145,8 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     build_args = {"crs": crs, "gsd": gsds, "tile_px": tile_px, "overlap": overlap,
                   "min_valid": min_valid, "bands": bands, "preset": preset, "index": index,
                   "batch_size": batch_size, "bounds_lonlat": bounds_lonlat,
-                  "jpeg_quality": jpeg_quality}
+                  "jpeg_quality": jpeg_quality,
+                  "dem": None if dem is None else str(dem), "dem_scale": dem_scale}
     dense_cells = tile_px // minfo["dense_stride"]
     manifest = {
         "mapdb_version": __version__,
@@ -154,6 +164,7 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
         "inputs": input_records,
         "jpeg_quality": jpeg_quality,
         "area_km2": float(sum(m.valid_area_m2 for m in mosaics) / 1e6),
+        "dem": None if terrain_dem is None else _dem_record(terrain_dem),
     }
     fp = fingerprint(manifest)  # inputs' sha256 are in the manifest
     logger.debug("build %s\n%s", pack, pformat(build_args))
@@ -164,7 +175,7 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     try:
         writer = PackWriter.open(part, manifest, tile_px=tile_px, global_dim=minfo["global_dim"],
                                  dense_shape=(dense_cells, dense_cells, minfo["dense_dim"]),
-                                 fingerprint=fp)
+                                 fingerprint=fp, height_grid=_grid(terrain_dem))
     except OSError as exc:
         raise write_error(exc, part) from None
     start = writer.last_candidate + 1
@@ -195,13 +206,13 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
                     if keep_tile(tile, min_valid, source_valid_px[(spec.source, spec.level)]):
                         batch.append((spec.index, tile))
                     if len(batch) == batch_size:
-                        _write_batch(writer, model, batch, wcrs, device, jpeg_quality)
+                        _write_batch(writer, model, batch, wcrs, device, jpeg_quality, terrain_dem)
                         kept_this_run += len(batch)
                         batch = []
                         rate = kept_this_run / (time.perf_counter() - t0)
                         bar.set_postfix_str(f"{rate:.1f} tiles/s")
             if batch:
-                _write_batch(writer, model, batch, wcrs, device, jpeg_quality)
+                _write_batch(writer, model, batch, wcrs, device, jpeg_quality, terrain_dem)
                 kept_this_run += len(batch)
     except OSError as exc:
         writer.close()
@@ -234,7 +245,22 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     return pack
 
 
-def _write_batch(writer, model, batch: list[tuple[int, Tile]], crs, device: str, quality: int) -> None:
+def _grid(dem) -> int:
+    from mapdb import terrain
+
+    return terrain.GRID if dem is not None else 0
+
+
+def _dem_record(dem) -> dict:
+    from mapdb import terrain
+    from mapdb.weights import file_sha256
+
+    return {"path": str(dem.path), "sha256": file_sha256(dem.path), "scale": dem.scale,
+            "grid": terrain.GRID}
+
+
+def _write_batch(writer, model, batch: list[tuple[int, Tile]], crs, device: str, quality: int,
+                 dem=None) -> None:
     from mapdb import extract, geo
 
     tiles = [t for _, t in batch]
@@ -253,7 +279,14 @@ def _write_batch(writer, model, batch: list[tuple[int, Tile]], crs, device: str,
         "dense": feats["dense"].astype(np.float16),
         "jpeg": [encode_jpeg(tl.array, quality) for tl in tiles],
         "mask": np.stack([tl.mask for tl in tiles]),
+        **({} if dem is None else {"height": _heights(dem, crs, tiles)}),
     })
+
+
+def _heights(dem, crs, tiles: list[Tile]) -> np.ndarray:
+    from mapdb import terrain
+
+    return terrain.tile_heights(dem, crs, [t.spec for t in tiles])
 
 
 class _NoBar:

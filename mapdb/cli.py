@@ -116,12 +116,17 @@ def main(verbose: int, quiet: int) -> None:
 @click.option("--index", "index_kind", type=click.Choice(["auto", "flat", "ivfpq"]), default="auto",
               show_default=True, help="FAISS index: exact inner product, or IVF-PQ for large packs.")
 @click.option("--batch-size", type=int, default=8, show_default=True)
+@click.option("--dem", type=click.Path(path_type=Path), default=None,
+              help="Terrain model (GeoTIFF, any CRS, heights in metres): tiles store heights so "
+              "camera poses are solved over relief.")
+@click.option("--dem-scale", type=click.FloatRange(min=0, min_open=True), default=1.0,
+              show_default=True, help="Multiply DEM values by this to get metres (0.3048 for feet).")
 @threads_opt
 @device_opt
 @overwrite_opt
 @clean_errors
 def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, weights, index_kind,
-          batch_size, threads, device, overwrite):
+          batch_size, dem, dem_scale, threads, device, overwrite):
     """Build a pack from GeoTIFF mosaics (or VRTs).
 
     \b
@@ -135,7 +140,7 @@ def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, we
     out = run_build(list(inputs), pack, crs=crs, gsd=_floats(gsd), tile_px=tile_px, overlap=overlap,
                     min_valid=min_valid, bands=_ints(bands), preset=preset, weights=weights,
                     index=index_kind, batch_size=batch_size, threads=threads, device=device,
-                    overwrite=overwrite)
+                    overwrite=overwrite, dem=dem, dem_scale=dem_scale)
     click.echo(format_info(info(out)))
 
 
@@ -249,9 +254,18 @@ def eval_cmd(fixes, flights, json_out, plots, map_path):
 @click.option("--hfov", type=float, default=60.0, show_default=True, help="Horizontal FOV, degrees.")
 @click.option("--size", default="640x480", show_default=True, help="Image size WxH.")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--tilt", "tilt_deg", type=click.FloatRange(0, 30), default=3.0, show_default=True,
+              help="Camera roll and pitch drawn per frame in [-TILT, TILT] degrees (0 = nadir).")
+@click.option("--attitude-noise", type=click.FloatRange(0, 10), default=0.0, show_default=True,
+              help="Noise (1-sigma, degrees) of the logged roll/pitch; the truth is kept too.")
+@click.option("--dem", type=click.Path(path_type=Path), default=None,
+              help="Render over this terrain model (heights in metres); --alt is above it.")
+@click.option("--dem-scale", type=click.FloatRange(min=0, min_open=True), default=1.0,
+              show_default=True, help="Multiply DEM values by this to get metres.")
 @overwrite_opt
 @clean_errors
-def simulate(geotiff, out_dir, pattern, length_m, n_frames, alt_m, hfov, size, seed, overwrite):
+def simulate(geotiff, out_dir, pattern, length_m, n_frames, alt_m, hfov, size, seed, tilt_deg,
+             attitude_noise, dem, dem_scale, overwrite):
     """Render the frames a downward camera would see over GEOTIFF, with ground truth.
 
     \b
@@ -267,7 +281,8 @@ def simulate(geotiff, out_dir, pattern, length_m, n_frames, alt_m, hfov, size, s
         raise click.BadParameter("expected --size WxH and --alt M or MIN:MAX") from None
     csv_path = run_simulate(geotiff, out_dir, pattern=pattern, length_m=length_m, n_frames=n_frames,
                             alt_m=alt if len(alt) > 1 else alt[0], hfov_deg=hfov, size=(w, h),
-                            seed=seed, overwrite=overwrite)
+                            seed=seed, overwrite=overwrite, tilt_deg=tilt_deg,
+                            attitude_noise_deg=attitude_noise, dem=dem, dem_scale=dem_scale)
     click.echo(f"wrote {csv_path}")
 
 

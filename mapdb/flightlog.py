@@ -50,6 +50,7 @@ FLIGHT_CSV_NAME = "flight.csv"  # a folder holding this file is read as that CSV
 # ranges are written in schemas/flight.schema.json (a test keeps the two in step).
 CSV_RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "alt_agl_m": (0.0, math.inf, False, False),
+    "alt_amsl_m": (-500.0, 12000.0, True, True),
     "yaw_deg": (-math.inf, math.inf, False, False),
     "hfov_deg": (0.0, 180.0, False, False),
     "focal_px": (0.0, math.inf, False, False),
@@ -519,7 +520,8 @@ def _csv_frame(csv_path: Path, line: int, row: dict) -> Frame:
     dist = [values[k] for k in ("k1", "k2", "p1", "p2", "k3")]
     fields = dict(
         name=name, path=path, timestamp=(row.get("timestamp") or "").strip() or None,
-        alt_agl_m=values["alt_agl_m"], yaw_deg=yaw, roll_deg=roll, pitch_deg=pitch,
+        alt_agl_m=values["alt_agl_m"], alt_amsl_m=values["alt_amsl_m"], yaw_deg=yaw,
+        roll_deg=roll, pitch_deg=pitch,
         hfov_deg=values["hfov_deg"], focal_px=values["focal_px"],
         cx_px=values["cx_px"], cy_px=values["cy_px"],
         distortion=tuple(v or 0.0 for v in dist) if any(v is not None for v in dist) else None,

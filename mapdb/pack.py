@@ -31,7 +31,8 @@ from mapdb.types import Tile, TileSpec
 
 logger = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: optional per-tile terrain heights (tiles/height); 1 still opens
+READABLE_VERSIONS = (1, 2)
 FORMAT = "mapdb-pack"  # root attribute `format`: tells a pack from any other HDF5 file
 # v108: attributes larger than 64 KiB (the manifest); not v110, whose superblock marks a file
 # "open for write" so that a partial file left by kill -9 could not be reopened to resume.
@@ -67,6 +68,9 @@ JPEG_BYTES = "imagery/jpeg"  # all tiles' JPEG files back to back, uint8 (total_
 JPEG_OFFSET = "imagery/jpeg_offset"  # (N,) int64 start of tile i in JPEG_BYTES
 JPEG_LENGTH = "imagery/jpeg_length"  # (N,) int32 byte length of tile i
 INDEX = "index/faiss"  # serialized faiss index, uint8 (nbytes,), contiguous
+# optional: terrain heights of each tile's lattice samples (`mapdb build --dem`), NaN = unknown
+HEIGHT = "tiles/height"  # (N, G, G) float32, G = mapdb.terrain.GRID; metres
+HEIGHT_COLUMN = (HEIGHT, np.dtype("<f4"), "height")
 ROW_DATASETS = tuple(c[0] for c in COLUMNS.values()) + (JPEG_OFFSET, JPEG_LENGTH)
 DATASETS = ROW_DATASETS + (JPEG_BYTES, INDEX)
 BATCH_KEYS = tuple(COLUMNS) + ("jpeg",)
@@ -118,6 +122,15 @@ def _walk_datasets(f: h5py.File) -> list[str]:
     return sorted(names)
 
 
+def _columns(row_shapes: dict) -> dict:
+    """The per-tile columns a pack with these row shapes holds (heights only when asked for)."""
+    return {**COLUMNS, **({"height": HEIGHT_COLUMN} if "height" in row_shapes else {})}
+
+
+def _row_datasets(f: h5py.File) -> tuple:
+    return ROW_DATASETS + ((HEIGHT,) if HEIGHT in f else ())
+
+
 class PackWriter:
     """Writes a pack's partial file a batch at a time; see `open`, `append`, `finalize`.
 
@@ -132,6 +145,7 @@ class PackWriter:
         self.path = path
         self._manifest = dict(manifest)
         self._row_shapes = row_shapes  # batch key -> row shape
+        self._columns = _columns(row_shapes)
         self.committed = int(f.attrs["committed"])
         self.last_candidate = int(f.attrs["last_candidate"])
         self._blob_end = 0
@@ -142,7 +156,8 @@ class PackWriter:
     # -- opening -------------------------------------------------------------------------------
     @classmethod
     def open(cls, partial_path: Path, manifest: dict, *, tile_px: int, global_dim: int,
-             dense_shape: tuple[int, int, int], fingerprint: str) -> "PackWriter":
+             dense_shape: tuple[int, int, int], fingerprint: str,
+             height_grid: int = 0) -> "PackWriter":
         """Create `partial_path`, or resume it when it holds a build with the same fingerprint.
 
         A partial file from another build (different fingerprint or shapes) or one that cannot be
@@ -156,8 +171,11 @@ class PackWriter:
         named = {"global": (int(global_dim),), "dense": tuple(int(v) for v in dense_shape),
                  "mask": mask_shape}
         row_shapes = {k: named[v[2]] if isinstance(v[2], str) else v[2] for k, v in COLUMNS.items()}
+        if height_grid:
+            row_shapes["height"] = (int(height_grid), int(height_grid))
         layout = {"tile_px": int(tile_px), "global_dim": int(global_dim),
-                  "dense_shape": list(row_shapes["dense"]), "fingerprint": str(fingerprint)}
+                  "dense_shape": list(row_shapes["dense"]), "fingerprint": str(fingerprint),
+                  "height_grid": int(height_grid)}
 
         f = None
         try:
@@ -201,7 +219,7 @@ class PackWriter:
                 logger.warning("%s holds %s; starting the build over", path, why)
             else:
                 n = int(a["committed"])
-                if any(f[name].shape[0] < n for name in ROW_DATASETS):
+                if any(f[name].shape[0] < n for name in _row_datasets(f)):
                     logger.warning("%s is inconsistent (fewer rows than committed); starting over",
                                    path)
                     same = False
@@ -209,7 +227,7 @@ class PackWriter:
                 f.close()
                 path.unlink()
                 return None
-            for name in ROW_DATASETS:  # rows written after the last commit are overwritten
+            for name in _row_datasets(f):  # rows written after the last commit are overwritten
                 f[name].resize(n, axis=0)
             end = int(f[JPEG_OFFSET][n - 1]) + int(f[JPEG_LENGTH][n - 1]) if n else 0
             f[JPEG_BYTES].resize(end, axis=0)
@@ -236,7 +254,7 @@ class PackWriter:
             f.attrs["last_candidate"] = -1
             for k, v in layout.items():
                 f.attrs[k] = v
-            for key, (name, dtype, _) in COLUMNS.items():
+            for key, (name, dtype, _) in _columns(row_shapes).items():
                 shape = row_shapes[key]
                 per_tile = key in ("dense", "mask")  # big rows: one tile per chunk
                 chunks = (1, *shape) if per_tile else (_row_chunk(shape, dtype), *shape)
@@ -260,12 +278,13 @@ class PackWriter:
 
     # -- writing -------------------------------------------------------------------------------
     def _check_batch(self, batch: dict) -> tuple[int, dict]:
-        missing = [k for k in BATCH_KEYS if k not in batch]
+        missing = [k for k in BATCH_KEYS + (("height",) if "height" in self._columns else ())
+                   if k not in batch]
         if missing:
             raise ValueError(f"pack batch lacks key(s) {missing}")
         b = len(batch["jpeg"])
         cols = {}
-        for key, (_, dtype, _) in COLUMNS.items():
+        for key, (_, dtype, _) in self._columns.items():
             arr = np.asarray(batch[key])
             if key == "mask":
                 if arr.shape != (b, self._row_shapes["mask"][0], self._row_shapes["mask"][0]):
@@ -304,7 +323,7 @@ class PackWriter:
         blob_stop = self._blob_end + int(lengths.sum())
         try:
             for key, arr in cols.items():
-                ds = self._f[COLUMNS[key][0] if key in COLUMNS else key]
+                ds = self._f[self._columns[key][0] if key in self._columns else key]
                 ds.resize(stop, axis=0)
                 ds[start:stop] = arr
             blob = self._f[JPEG_BYTES]
@@ -350,7 +369,7 @@ class PackWriter:
             raise ValueError(f"pack manifest lacks required key(s) {missing}")
         index_bytes = np.ascontiguousarray(index_bytes, dtype=np.uint8).reshape(-1)
         try:
-            for name in ROW_DATASETS:
+            for name in _row_datasets(self._f):
                 self._f[name].resize(self.committed, axis=0)
             self._f[JPEG_BYTES].resize(self._blob_end, axis=0)
             if INDEX in self._f:
@@ -431,9 +450,9 @@ class Pack:
         if f.attrs.get("format") != FORMAT:
             raise PackError(f"{p} is not a mapdb pack or is corrupt; rebuild it with `mapdb build`")
         version = int(f.attrs.get("schema_version", -1))
-        if version != SCHEMA_VERSION:
+        if version not in READABLE_VERSIONS:
             raise PackError(f"{p} has pack schema version {version} but this mapdb "
-                            f"({__version__}) reads version {SCHEMA_VERSION}; rebuild the pack "
+                            f"({__version__}) reads versions {list(READABLE_VERSIONS)}; rebuild the pack "
                             f"with this mapdb (`mapdb build ... -o {p} --overwrite`)")
         if f.attrs.get("state") != "complete":
             raise PackError(f"{p} is an unfinished build; run the same `mapdb build` command "
@@ -447,7 +466,7 @@ class Pack:
         if missing:
             raise PackError(f"{p} lacks dataset(s) {', '.join('/' + n for n in missing)}; the pack "
                             f"is corrupt, rebuild it")
-        rows = {n: f[n].shape[0] for n in ROW_DATASETS}
+        rows = {n: f[n].shape[0] for n in _row_datasets(f)}
         if len(set(rows.values())) != 1:
             raise PackError(f"{p} has columns of different lengths {rows}; the pack is corrupt, "
                             f"rebuild it")
@@ -588,6 +607,18 @@ class Pack:
         for j, i in enumerate(ids):
             out[j] = self._read(name, self._row(i))
         return out
+
+    @property
+    def has_heights(self) -> bool:
+        """Built with a DEM (`mapdb build --dem`): tiles know their terrain heights."""
+        return HEIGHT in self._f
+
+    def heights(self, i: int) -> Optional[np.ndarray]:
+        """(G, G) float32 terrain heights of tile `i`'s lattice samples (NaN unknown), or None
+        for a pack built without a DEM."""
+        if not self.has_heights:
+            return None
+        return np.asarray(self._read(HEIGHT, self._row(i)), np.float32)
 
     def index(self):
         """The deserialized faiss index over `global_desc()` (cached)."""

@@ -22,7 +22,7 @@ rectangle of valid imagery, with a margin of one footprint radius, so most frame
 Flight CSV (`flight.csv`, written with `flightlog.write_flight_csv`), one row per produced frame:
 - image: file name relative to the CSV's folder (`frame_00012.jpg`, numbered by planned pose, so
   gaps show skipped poses); timestamp: ISO 8601 UTC, `interval_s` apart per planned pose;
-- alt_agl_m: camera height above the (flat) ground;
+- alt_agl_m: camera height above the ground vertically below it (flat, or the DEM's relief);
 - yaw_deg: TRUE heading of the image top, degrees clockwise from true north, in [0, 360): the
   direction on the ground that the top edge of the image faces. Same meaning as DJI GimbalYaw: the
   world appears rotated counter-clockwise by yaw in the image, so rotating the image *clockwise* by
@@ -31,10 +31,12 @@ Flight CSV (`flight.csv`, written with `flightlog.write_flight_csv`), one row pe
 - lat, lon: ground truth = the drone's position (the ground point straight below the camera), as
   GPS would log it. Localization is judged against this. With tilt the image centre sees another
   point: center_lat, center_lon (the image-centre ray's ground point);
-- extras: roll_deg, pitch_deg (tilt; pitch > 0 turns the optical axis towards the image top,
-  roll > 0 towards the image right; applied as R = R_yaw · Ry(roll) · Rx(pitch) in camera axes),
-  gsd_m (nadir ground sampling distance, m/px), k1, and the appearance actually drawn: gain, wb_r,
-  wb_g, wb_b, haze, blur_px, noise_dn, jpeg_quality.
+- roll_deg, pitch_deg: the logged camera attitude, mapdb convention (`mapdb.camera`: pitch > 0
+  turns the optical axis towards the image top, roll > 0 towards the image right; R_cam->ENU =
+  N(yaw) Ry(roll) Rx(pitch)); with attitude_noise_deg the log's noise is added and
+  true_roll_deg / true_pitch_deg hold the rendered attitude;
+- extras: gsd_m (nadir ground sampling distance, m/px), k1, alt_amsl_m (with a DEM), and the
+  appearance actually drawn: gain, wb_r, wb_g, wb_b, haze, blur_px, noise_dn, jpeg_quality.
 """
 
 from __future__ import annotations
@@ -218,13 +220,47 @@ class _Reprojector:
         return out[..., 0], out[..., 1]
 
 
-def _ground_xy(camera: Camera, pose: Pose, jac: np.ndarray, u, v) -> tuple[np.ndarray, np.ndarray]:
-    e, n = ground_offsets(camera.rays(u, v), pose)
-    return (pose.x + jac[0, 0] * e + jac[0, 1] * n, pose.y + jac[1, 0] * e + jac[1, 1] * n)
+TERRAIN_ITERS = 40  # fixed-point steps of the ray-terrain intersection
+TERRAIN_TOL_M = 0.01
 
 
-def source_pixels(src, work_crs, pose: Pose, camera: Camera,
-                  exact: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def _ground_xy(camera: Camera, pose: Pose, jac: np.ndarray, u, v,
+               terrain=None) -> tuple[np.ndarray, np.ndarray]:
+    return ground_hits(camera.rays(u, v), pose, jac, terrain)
+
+
+def ground_hits(rays: np.ndarray, pose: Pose, jac: np.ndarray,
+                terrain=None) -> tuple[np.ndarray, np.ndarray]:
+    """Working-CRS (x, y) where camera-frame `rays` meet the ground: flat at the height under the
+    drone, or `terrain` (a `mapdb.terrain.Terrain`), intersected by fixed-point iteration along
+    each ray (the camera is `pose.alt_m` above the terrain vertically below it). NaN where the
+    terrain is unknown or the iteration does not settle (a ray grazing a steep slope)."""
+    e, n = ground_offsets(rays, pose)
+    x, y = pose.x + jac[0, 0] * e + jac[0, 1] * n, pose.y + jac[1, 0] * e + jac[1, 1] * n
+    if terrain is None:
+        return x, y
+    h0 = float(terrain.height(pose.x, pose.y))
+    if not np.isfinite(h0):
+        return np.full_like(x, np.nan), np.full_like(y, np.nan)
+    top = h0 + pose.alt_m  # the camera's height
+    t_flat = 1.0  # offsets scale with the ray parameter: t = 1 is the plane at h0
+    t = np.full(np.shape(x), t_flat)
+    for _ in range(TERRAIN_ITERS):
+        gx, gy = pose.x + (x - pose.x) * t, pose.y + (y - pose.y) * t
+        h = terrain.height(gx, gy)
+        t_new = (top - h) / pose.alt_m
+        done = np.nanmax(np.abs(t_new - t)) * pose.alt_m < TERRAIN_TOL_M if np.isfinite(
+            t_new).any() else True
+        t = t_new
+        if done:
+            break
+    else:
+        t = np.where(np.abs(t_new - t) * pose.alt_m < 10 * TERRAIN_TOL_M, t, np.nan)
+    return pose.x + (x - pose.x) * t, pose.y + (y - pose.y) * t
+
+
+def source_pixels(src, work_crs, pose: Pose, camera: Camera, exact: bool = False,
+                  terrain=None) -> tuple[np.ndarray, np.ndarray]:
     """(cols, rows) float64 (H, W): source-raster pixel coordinates (rasterio convention, pixel
     (0, 0)'s upper-left corner at 0, 0) seen by each output pixel centre.
 
@@ -241,7 +277,9 @@ def source_pixels(src, work_crs, pose: Pose, camera: Camera,
         # the footprint's extreme ground points lie on the image border (monotonic mapping)
         bu = np.concatenate([np.arange(w), np.full(h, w - 1), np.arange(w), np.zeros(h)])
         bv = np.concatenate([np.zeros(w), np.arange(h), np.full(w, h - 1), np.arange(h)])
-        bx, by = _ground_xy(camera, pose, jac, bu.astype(float), bv.astype(float))
+        bx, by = _ground_xy(camera, pose, jac, bu.astype(float), bv.astype(float), terrain)
+        ok = np.isfinite(bx) & np.isfinite(by)
+        bx, by = (bx[ok], by[ok]) if ok.any() else (np.array([pose.x]), np.array([pose.y]))
         px = math.sqrt(abs(src.transform.a * src.transform.e - src.transform.b * src.transform.d))
         reproject = (lambda x, y: transform_xy(x, y, work_crs, src.crs)) if exact else \
             _Reprojector(work_crs, src.crs, (bx.min(), by.min(), bx.max(), by.max()), px)
@@ -251,18 +289,17 @@ def source_pixels(src, work_crs, pose: Pose, camera: Camera,
     for v0 in range(0, h, _STRIP):
         v1 = min(v0 + _STRIP, h)
         uu, vv = np.meshgrid(u_all, np.arange(v0, v1, dtype=float))
-        gx, gy = _ground_xy(camera, pose, jac, uu, vv)
+        gx, gy = _ground_xy(camera, pose, jac, uu, vv, terrain)
         sx, sy = (gx, gy) if reproject is None else reproject(gx, gy)
         cols[v0:v1], rows[v0:v1] = inv @ (sx, sy)
     return cols, rows
 
 
-def ground_point(work_crs, pose: Pose, ray=(0.0, 0.0, 1.0)) -> tuple[float, float]:
+def ground_point(work_crs, pose: Pose, ray=(0.0, 0.0, 1.0), terrain=None) -> tuple[float, float]:
     """Working-CRS (x, y) of the ground point hit by one camera-frame ray (default: the centre)."""
-    e, n = ground_offsets(np.asarray(ray, float)[None], pose)
     jac = enu_jacobian(work_crs, pose.x, pose.y)
-    return (float(pose.x + jac[0, 0] * e[0] + jac[0, 1] * n[0]),
-            float(pose.y + jac[1, 0] * e[0] + jac[1, 1] * n[0]))
+    x, y = ground_hits(np.asarray(ray, float)[None], pose, jac, terrain)
+    return float(x[0]), float(y[0])
 
 
 # ------------------------------------------------------------------------------------ rendering
@@ -284,13 +321,14 @@ def _stretch(src) -> Optional[tuple[float, float]]:
 
 
 def render_frame(src, work_crs, pose: Pose, camera: Camera,
-                 stretch: Optional[tuple[float, float]] = None) -> tuple[Optional[np.ndarray], str]:
+                 stretch: Optional[tuple[float, float]] = None,
+                 terrain=None) -> tuple[Optional[np.ndarray], str]:
     """(image (H, W, 3) float32 RGB in DN 0..255, '') or (None, reason) for a pose whose footprint
     leaves the raster ('outside') or is more than MAX_INVALID nodata ('nodata')."""
     from rasterio.enums import Resampling
     from rasterio.windows import Window
 
-    cols, rows = source_pixels(src, work_crs, pose, camera)
+    cols, rows = source_pixels(src, work_crs, pose, camera, terrain=terrain)
     if not (np.isfinite(cols).all() and np.isfinite(rows).all()) or cols.min() < 0 \
             or rows.min() < 0 or cols.max() > src.width or rows.max() > src.height:
         return None, "outside"
@@ -585,6 +623,29 @@ def _open(geotiff: Path):
     return src
 
 
+def _terrain(dem: Path, scale: float, work, box, src):
+    """The DEM over the planning box (plus the footprint margin) in the working CRS, at about
+    the imagery's resolution (at least 1 m)."""
+    from mapdb.terrain import Terrain, open_dem
+
+    res = max(1.0, float(min(abs(src.res[0]), abs(src.res[1]))))
+    pad = max(box[2] - box[0], box[3] - box[1])  # frames near the edge look beyond the box
+    d = open_dem(dem, scale)
+    t = Terrain.from_dem(d, work, (box[0] - pad, box[1] - pad, box[2] + pad, box[3] + pad), res)
+    if not np.isfinite(t.heights).any():
+        raise InputError(f"--dem {dem}: no height over {src.name}; give a DEM covering it")
+    return t
+
+
+def _truth_extras(pose: "Pose", noise: float, terrain) -> dict:
+    out = {}
+    if noise > 0:
+        out.update(true_roll_deg=round(pose.roll_deg, 4), true_pitch_deg=round(pose.pitch_deg, 4))
+    if terrain is not None:
+        out["alt_amsl_m"] = round(float(terrain.height(pose.x, pose.y)) + pose.alt_m, 3)
+    return out
+
+
 def _prepare_out(out_dir: Path, overwrite: bool) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     old = sorted(out_dir.glob("frame_*.jpg")) + ([out_dir / CSV_NAME]
@@ -603,7 +664,8 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
              interval_s: float = 1.0, heading_noise_deg: float = 5.0, tilt_deg: float = 3.0,
              distortion_k1: float = 0.0, appearance: Optional[dict] = None,
              jpeg_quality: Union[int, Tuple[int, int]] = JPEG_QUALITY,
-             margin_m: Optional[float] = None) -> Path:
+             margin_m: Optional[float] = None, attitude_noise_deg: float = 0.0,
+             dem: Optional[Path] = None, dem_scale: float = 1.0) -> Path:
     """Render a flight over `geotiff` into `out_dir` (JPEG frames + flight.csv); returns the CSV.
 
     pattern: 'straight' (one leg across the area through its centre, seed-random direction),
@@ -621,6 +683,11 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
       (Gaussian sigma), noise 0-6 DN (Gaussian sigma). A dict = exactly the effects it names, each
       a (min, max) range or one value ({} = none).
     jpeg_quality: one value or an inclusive (min, max) range drawn per frame (default 70-95).
+    attitude_noise_deg: the logged roll_deg / pitch_deg are the rendered ones plus Gaussian noise
+      of this sigma (true_roll_deg / true_pitch_deg keep the truth): a gimbal or autopilot log.
+    dem: render over this terrain (any CRS; heights in metres x dem_scale): alt_m is then the
+      height above the terrain vertically below the camera, every pixel's ray meets the relief,
+      and alt_amsl_m (the camera's height in the DEM's datum) is written too.
     margin_m: distance kept between the path and the imagery's edge (default: the footprint
       radius at the highest altitude and largest tilt, so frames stay inside the imagery).
     Deterministic: the same arguments give the same bytes.
@@ -646,6 +713,7 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
     _check(n_frames is None or n_frames >= 1, f"n_frames={n_frames}: need at least one frame")
     _check(length_m is None or length_m >= 0, f"length_m={length_m}: must be >= 0")
     _check(margin_m is None or margin_m >= 0, f"margin_m={margin_m}: must be >= 0")
+    _check(0 <= attitude_noise_deg <= 10, f"attitude_noise_deg={attitude_noise_deg}: use 0..10")
     ranges = _appearance_ranges(appearance)
     camera = Camera(int(size[0]), int(size[1]), float(hfov_deg), float(distortion_k1))
 
@@ -660,6 +728,7 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
         j0 = enu_jacobian(work, (bx0 + bx1) / 2, (by0 + by1) / 2)
         k = float(math.sqrt(abs(np.linalg.det(j0))))
         area = _planning_area(src, work, margin * float(np.linalg.norm(j0, 2)))
+        terrain = _terrain(dem, dem_scale, work, (bx0, by0, bx1, by1), src) if dem else None
 
         spacing_m = speed_mps * interval_s
         leg_m = (1 - SIDE_OVERLAP) * 2 * alts[0] * math.tan(math.radians(hfov_deg) / 2)
@@ -699,6 +768,8 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
             alt = np.full(n, alts[0])
         heading_noise = _smooth_noise(rng, n, heading_noise_deg, HEADING_RHO)
         tilts = rng.uniform(-tilt_deg, tilt_deg, (n, 2)) if tilt_deg > 0 else np.zeros((n, 2))
+        logged = tilts + (rng.normal(0.0, attitude_noise_deg, (n, 2)) if attitude_noise_deg > 0
+                          else 0.0)
 
         _prepare_out(out_dir, overwrite)
         rows, skipped = [], {"outside": 0, "nodata": 0}
@@ -709,7 +780,7 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
                                           math.cos(math.radians(track_az[i]))])
             yaw = float((math.degrees(math.atan2(e, nn)) + heading_noise[i]) % 360.0)
             pose = Pose(x, y, float(alt[i]), yaw, float(tilts[i, 0]), float(tilts[i, 1]))
-            img, reason = render_frame(src, work, pose, camera, stretch)
+            img, reason = render_frame(src, work, pose, camera, stretch, terrain)
             if img is None:
                 skipped["nodata" if reason.startswith("nodata") else "outside"] += 1
                 logger.debug("pose %d not rendered: %s", i, reason)
@@ -725,7 +796,7 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
                 raise InputError(f"{out_dir / name}: JPEG encoding failed")
             (out_dir / name).write_bytes(buf.tobytes())
             lon, lat = (float(v) for v in to_lonlat(x, y, work))
-            cx, cy = ground_point(work, pose)
+            cx, cy = ground_point(work, pose, terrain=terrain)
             clon, clat = (float(v) for v in to_lonlat(cx, cy, work))
             t = EPOCH + timedelta(seconds=i * interval_s)
             rows.append(dict(
@@ -733,8 +804,9 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
                 alt_agl_m=round(pose.alt_m, 3), yaw_deg=round(yaw, 4),
                 hfov_deg=round(camera.hfov_deg, 6), focal_px=round(camera.focal_px, 4),
                 lat=round(lat, 9), lon=round(lon, 9), center_lat=round(clat, 9),
-                center_lon=round(clon, 9), roll_deg=round(pose.roll_deg, 4),
-                pitch_deg=round(pose.pitch_deg, 4), gsd_m=round(camera.gsd(pose.alt_m), 6),
+                center_lon=round(clon, 9), roll_deg=round(float(logged[i, 0]), 4),
+                pitch_deg=round(float(logged[i, 1]), 4), gsd_m=round(camera.gsd(pose.alt_m), 6),
+                **_truth_extras(pose, attitude_noise_deg, terrain),
                 k1=camera.k1, **{k: round(float(v), 4) for k, v in look.items()},
                 jpeg_quality=quality,
             ))

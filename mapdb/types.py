@@ -122,6 +122,7 @@ class Frame:
     path: Path
     timestamp: Optional[str] = None
     alt_agl_m: Optional[float] = None  # height above ground (DJI RelativeAltitude)
+    alt_amsl_m: Optional[float] = None  # height in the terrain model's datum (with a DEM pack)
     yaw_deg: Optional[float] = None  # camera heading, degrees clockwise from north (a prior)
     hfov_deg: Optional[float] = None  # horizontal field of view of the full image
     focal_px: Optional[float] = None  # focal length in pixels of the full image

@@ -261,8 +261,15 @@ def test_open_wrong_schema_version(built):
     with pytest.raises(PackError) as e:
         Pack(built)
     msg = str(e.value)
-    assert f"version {SCHEMA_VERSION + 1}" in msg and f"version {SCHEMA_VERSION}" in msg
+    assert f"version {SCHEMA_VERSION + 1}" in msg and "versions [1, 2]" in msg
     assert "rebuild" in msg and str(built) in msg
+
+
+def test_a_version_1_pack_still_opens_as_a_plane(built):
+    with h5py.File(built, "r+") as f:  # a v1 pack is a v2 pack without terrain heights
+        f.attrs["schema_version"] = 1
+    with Pack(built) as p:
+        assert not p.has_heights and p.heights(0) is None and p.n > 0
 
 
 def test_open_missing_dataset(built):

@@ -14,6 +14,7 @@ goes (`output`).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from contextlib import contextmanager
@@ -148,6 +149,7 @@ class Localizer:
 
         if frame.status is not None:
             raise FrameError(frame.status, frame.error or "")
+        frame = self._above_terrain(frame)
         c = self.conf
         known = hypotheses.frame_gsd(frame, c) is not None
         plans = hypotheses.scale_plans(frame, c, self.levels, self.tile_px, frame.width or 1) \
@@ -174,6 +176,17 @@ class Localizer:
                        score=0.0 if top is None else round(top.score, 3),
                        tile=-1 if top is None else top.tile, message=d.message)
         return self._fix(shot, d.best, timer)
+
+    def _above_terrain(self, frame: Frame) -> Frame:
+        """A frame logging only its height in the terrain's datum (alt_amsl_m): its height above
+        ground from a pack with terrain, at the pack's typical terrain height (the scale plan
+        tolerates the rest; the pose then measures the real height)."""
+        if frame.alt_agl_m is not None or frame.alt_amsl_m is None:
+            return frame
+        ground = self.tiles.median_height()
+        if ground is None or frame.alt_amsl_m - ground <= 0:
+            return frame
+        return dataclasses.replace(frame, alt_agl_m=frame.alt_amsl_m - ground)
 
     def _shot(self, frame: Frame, image: np.ndarray) -> Shot:
         from mapdb import camera, prepare
@@ -310,19 +323,21 @@ class Localizer:
             return fix
         clon, clat = (float(v[0]) for v in geo.to_lonlat([cp.x], [cp.y], self.pack.crs))
         fix.lat, fix.lon, fix.x, fix.y = clat, clon, cp.x, cp.y
-        fix.alt_m, fix.yaw_deg = round(cp.height_m, 2), round(cp.yaw_deg, 2)
+        ground = self.tiles.height_at(cp.x, cp.y, cand.level)  # terrain under the camera
+        height = cp.height_m - (ground or 0.0)
+        fix.alt_m, fix.yaw_deg = round(height, 2), round(cp.yaw_deg, 2)
         fix.roll_deg, fix.pitch_deg = round(cp.roll_deg, 2), round(cp.pitch_deg, 2)
         fix.position = Position.CAMERA
         fix.sigma_e_m, fix.sigma_n_m = (float(np.sqrt(cp.cov_en[i, i])) for i in (0, 1))
         fix.cov_en_m2 = float(cp.cov_en[0, 1])
-        problem = self._implausible(frame, cp)
+        problem = self._implausible(frame, cp, height)
         if problem:
             fix.status, fix.message = Status.IMPLAUSIBLE, problem
         return fix
 
     def _camera_pose(self, shot: Shot, cand: Candidate):
         """(CameraPose, '') from the candidate's inlier correspondences, or (None, why not)."""
-        from mapdb import localize
+        from mapdb import localize, terrain
         from mapdb.query import pose
 
         m, prep = cand.match, cand.prep
@@ -333,7 +348,9 @@ class Localizer:
         tile_px = (np.asarray(m.tile_kp, np.float64) + 0.5) / f
         t = self.pack.spec(cand.tile).transform
         wx, wy = t @ (tile_px[:, 0], tile_px[:, 1])
-        world = np.column_stack([wx, wy, np.zeros(len(wx))])  # the pack's plane
+        hts = self.tiles.heights(cand.tile)  # None: the pack is a plane at height 0
+        wz = np.zeros(len(wx)) if hts is None else terrain.grid_height(hts, self.tile_px, tile_px)
+        world = np.column_stack([wx, wy, wz])
         lf = pose.LocalFrame.at(self.pack.crs, float(np.mean(wx)), float(np.mean(wy)))
         frame, k = shot.frame, shot.k
         if k is None:
@@ -347,15 +364,15 @@ class Localizer:
         cp = pose.solve(img, world, k, lf, c.pose_method, prior, c.pose_inflation)
         return (cp, "") if cp is not None else (None, "the camera pose did not solve")
 
-    def _implausible(self, frame: Frame, cp) -> str:
+    def _implausible(self, frame: Frame, cp, height: float) -> str:
         """Why a solved pose cannot be the camera's (below ground, or far from the logged height
         or tilt), '' when it can. A free and strong false-fix filter."""
         c = self.conf
-        if cp.height_m <= 0:
-            return f"the camera would be {cp.height_m:.1f} m, below the map surface"
+        if height <= 0:
+            return f"the camera would be {height:.1f} m, below the map surface"
         alt = frame.alt_agl_m
-        if alt and abs(cp.height_m - alt) > c.max_alt_err * alt:
-            return (f"the camera would be {cp.height_m:.0f} m above the map, the log says "
+        if alt and abs(height - alt) > c.max_alt_err * alt:
+            return (f"the camera would be {height:.0f} m above the ground, the log says "
                     f"{alt:.0f} m (more than {c.max_alt_err:.0%} off)")
         if frame.roll_deg is not None and frame.pitch_deg is not None:
             err = float(np.hypot(cp.roll_deg - frame.roll_deg, cp.pitch_deg - frame.pitch_deg))

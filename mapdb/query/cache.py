@@ -8,7 +8,7 @@ caches of bounded size.
 from __future__ import annotations
 
 from collections import OrderedDict
-from typing import Any, Callable, Hashable
+from typing import Any, Callable, Hashable, Optional
 
 import numpy as np
 
@@ -55,6 +55,8 @@ class TileCache:
         self._images = LRU(tiles)
         self._dense = LRU(dense)
         self._fine = LRU(tiles)
+        self._heights = LRU(dense)
+        self._median_height: Optional[float] = None
 
     def image(self, tile: int):
         """`mapdb.types.Tile` with decoded RGB pixels and mask."""
@@ -63,6 +65,42 @@ class TileCache:
     def dense(self, tile: int) -> np.ndarray:
         """(h, w, C) float16 dense coarse features."""
         return self._dense.get(tile, lambda: self.pack.dense([tile])[0].astype(np.float16))
+
+    def heights(self, tile: int) -> Optional[np.ndarray]:
+        """(G, G) terrain heights of the tile's lattice, unknown samples filled with the mean of
+        the known ones; None without terrain (a pack built without --dem)."""
+        from mapdb.terrain import unknown_to_plane
+
+        return self._heights.get(tile, lambda: unknown_to_plane(self.pack.heights(tile)))
+
+    def height_at(self, x: float, y: float, level: int) -> Optional[float]:
+        """Terrain height at a working-CRS point, from the tile of `level` whose centre is nearest
+        among those holding it; None without terrain or outside the pack."""
+        from mapdb.terrain import grid_height
+
+        if not self.pack.has_heights:
+            return None
+        b = self.pack.bounds()
+        inside = np.flatnonzero((b[:, 0] <= x) & (x <= b[:, 2]) & (b[:, 1] <= y) & (y <= b[:, 3])
+                                & (self.pack.levels_col() == level))
+        if len(inside) == 0:
+            return None
+        cx, cy = (b[inside, 0] + b[inside, 2]) / 2, (b[inside, 1] + b[inside, 3]) / 2
+        tile = int(inside[np.argmin(np.hypot(cx - x, cy - y))])
+        hts = self.heights(tile)
+        if hts is None:
+            return None
+        col, row = ~self.pack.spec(tile).transform @ (x, y)
+        return float(grid_height(hts, self.pack.tile_px, np.array([[col, row]]))[0])
+
+    def median_height(self) -> Optional[float]:
+        """A typical terrain height of the pack (from a sample of tiles), None without terrain."""
+        if self._median_height is None and self.pack.has_heights:
+            ids = np.unique(np.linspace(0, self.pack.n - 1, min(64, self.pack.n)).astype(int))
+            vals = [h for i in ids for h in [self.pack.heights(int(i))] if h is not None]
+            known = np.concatenate([v[np.isfinite(v)] for v in vals]) if vals else np.zeros(0)
+            self._median_height = float(np.median(known)) if known.size else None
+        return self._median_height
 
     def fine(self, tile: int, f: float, detect: Callable[[np.ndarray, np.ndarray, float], dict]
              ) -> dict:
