@@ -96,7 +96,7 @@ def read_fixes(path: PathLike) -> list[dict]:
 
 def ground_truth(flight: Path) -> dict[str, tuple[float, float]]:
     """{frame name: (lat, lon)} of the frames of a flight folder or CSV that have ground truth."""
-    from mapdb.flightlog import read_flight
+    from mapdb.flight import read_flight
 
     frames = read_flight(Path(flight))
     truth = {f.name: (float(f.gt_lat), float(f.gt_lon)) for f in frames

@@ -19,7 +19,7 @@ Frames whose footprint leaves the imagery, or whose footprint is more than 1 % n
 not produced (counted in the log), never padded; the trajectory is planned inside the largest
 rectangle of valid imagery, with a margin of one footprint radius, so most frames are valid.
 
-Flight CSV (`flight.csv`, written with `flightlog.write_flight_csv`), one row per produced frame:
+Flight CSV (`flight.csv`, written with `mapdb.flight.write_flight_csv`), one row per produced frame:
 - image: file name relative to the CSV's folder (`frame_00012.jpg`, numbered by planned pose, so
   gaps show skipped poses); timestamp: ISO 8601 UTC, `interval_s` apart per planned pose;
 - alt_agl_m: camera height above the (flat) ground;
@@ -645,7 +645,7 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
       radius at the highest altitude and largest tilt, so frames stay inside the imagery).
     Deterministic: the same arguments give the same bytes.
     """
-    from mapdb.flightlog import write_flight_csv
+    from mapdb.flight import write_flight_csv
     from mapdb.geo import crs_name, to_lonlat
 
     out_dir, geotiff = Path(out_dir), Path(geotiff)

@@ -139,6 +139,7 @@ class Frame:
     prior_sigma_m: Optional[float] = None  # its 1-sigma horizontal uncertainty, metres
     status: Optional[Status] = None  # set when the frame cannot be localized at all
     error: Optional[str] = None  # why (names the file or row and the fix)
+    video_time_s: Optional[float] = None  # a video frame: its time in `path`, seconds
 
     def hfov(self) -> Optional[float]:
         """Horizontal field of view in degrees from hfov or focal_px, None when unknown."""

@@ -42,7 +42,7 @@ def _write_fixes(path, rows, extra_cols=()):
 
 
 def _write_flight(path, names, lat=LAT0, lon=LON0, extra=None):
-    from mapdb.flightlog import write_flight_csv
+    from mapdb.flight import write_flight_csv
 
     rows = [dict(image=n, timestamp="", alt_agl_m=100.0, yaw_deg=0.0, hfov_deg=60.0, focal_px="",
                  lat=lat, lon=lon, **(extra or {}).get(n, {})) for n in names]

@@ -231,7 +231,7 @@ def test_a_prior_wrong_by_180_degrees_still_localizes(scene, tmp_path):
 def test_a_yaw_offset_verified_once_is_tried_first(scene, tmp_path):
     """A compass 90 deg off: neither the prior nor its opposite. The sweep finds the first frame;
     its fix tells the offset, which the next frames try first (no sweep needed any more)."""
-    from mapdb.flightlog import read_flight
+    from mapdb.flight import read_flight
     from mapdb.query import Localizer
 
     pack, flight, truth = scene

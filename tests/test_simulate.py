@@ -187,8 +187,8 @@ def test_deterministic_by_seed(make_geotiff, tmp_path):
     assert (a / "flight.csv").read_bytes() != (c / "flight.csv").read_bytes()
 
 
-def test_csv_reads_with_flightlog(make_geotiff, tmp_path):
-    from mapdb.flightlog import read_flight
+def test_csv_reads_with_flight_reader(make_geotiff, tmp_path):
+    from mapdb.flight import read_flight
 
     path = make_geotiff(size=(512, 512), res=0.5, origin=ORIGIN)
     csv_path = simulate(path, tmp_path / "f", n_frames=5, alt_m=50.0, size=(128, 96), seed=1)

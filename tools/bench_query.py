@@ -26,11 +26,11 @@ def main() -> None:
     ap.add_argument("--conf", default="{}", help="query conf overrides as JSON")
     args = ap.parse_args()
 
-    from mapdb import extract, flightlog
+    from mapdb import extract, flight
     from mapdb.query import STAGES, Localizer
 
     extract.set_threads(args.threads)
-    frames = flightlog.read_flight(args.flight)
+    frames = flight.read_flight(args.flight)
     loc = Localizer(args.pack, json.loads(args.conf))
     loc.localize(frames[0])  # warm-up
     fixes = []

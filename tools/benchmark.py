@@ -153,7 +153,7 @@ def _key(obj) -> str:
 # mapdb sources whose code decides a pack's or a rendered flight's bytes: a cached artefact made by
 # other code is rebuilt, so a report never mixes packs of an older extractor with newer queries.
 PACK_CODE = ("build.py", "tiling.py", "extract.py", "pack.py", "index.py", "geo.py", "models")
-FLIGHT_CODE = ("simulate.py", "flightlog.py", "geo.py")
+FLIGHT_CODE = ("simulate.py", "flight", "geo.py")
 
 
 def _code_hash(names: Sequence[str]) -> str:
@@ -280,7 +280,7 @@ def run_method(pack: Path, flights: dict[str, tuple[Path, list, Optional[set]]],
 
 
 def _read(flight: Path) -> list:
-    from mapdb.flightlog import read_flight
+    from mapdb.flight import read_flight
 
     return read_flight(flight)
 

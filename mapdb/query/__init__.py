@@ -158,7 +158,7 @@ class Localizer:
         return self._fix(frame, d.best)
 
     def _load(self, frame: Frame, plans: Optional[list[ScalePlan]]) -> np.ndarray:
-        from mapdb import flightlog
+        from mapdb import flight
 
         max_side = self.conf.decode_max_side
         if max_side is None and plans and frame.width:
@@ -167,7 +167,7 @@ class Localizer:
             p = plans[0]
             max_side = int(self.conf.fine_max_up * max(frame.width, frame.height or 0)
                            * p.frame_gsd / self.levels[p.level])
-        return flightlog.load_image(frame, max_side=max_side)
+        return flight.load_image(frame, max_side=max_side)
 
     def _try(self, image: np.ndarray, image_gsd: float, plan: ScalePlan, hyp: YawHypothesis,
              timer: Timer) -> list[Candidate]:
@@ -281,10 +281,14 @@ class QueryResult:
 def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path] = None,
           kml: Optional[Path] = None, conf: ConfLike = None, profile: bool = False,
           threads: Optional[int] = None, device: str = "cpu", overwrite: bool = False,
-          resume: bool = False, progress: bool = True) -> QueryResult:
+          resume: bool = False, progress: bool = True,
+          flight_options: Optional[Mapping[str, Any]] = None) -> QueryResult:
     """Localize every frame of `flight` against `pack`; fixes.csv is written as the flight goes
-    (`resume`: keep its rows and continue after them); GeoJSON / KML at the end."""
-    from mapdb import extract, flightlog
+    (`resume`: keep its rows and continue after them); GeoJSON / KML at the end.
+    `flight_options`: keyword arguments of `mapdb.flight.read_flight` (kind, srt, images, fps,
+    camera, hfov, focal_px, time_offset)."""
+    from mapdb import extract
+    from mapdb import flight as flights
     from mapdb.outputs import check_outputs
     from mapdb.query.output import write_tracks
 
@@ -293,7 +297,7 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
     check_outputs({"-o": fixes_path, "--geojson": geojson, "--kml": kml}, [Path(pack), Path(flight)],
                   overwrite=overwrite, keep=["-o"] if resume else [])
     extract.set_threads(threads)
-    frames = flightlog.read_flight(Path(flight))
+    frames = flights.read_flight(Path(flight), **dict(flight_options or {}))
     loc = Localizer(pack, conf, device=device)
     t0 = time.perf_counter()
     run = 0

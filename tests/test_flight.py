@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from mapdb import flightlog
+from mapdb import flight as flightlog
 from mapdb.errors import FlightError, FrameError
-from mapdb.flightlog import (
+from mapdb.flight import (
     FLIGHT_COLUMNS,
     camera_hfov,
     load_image,
@@ -284,7 +284,7 @@ def test_whole_flight_errors(tmp_path):
     with pytest.raises(FlightError, match="empty: no photos"):
         read_flight(tmp_path / "empty")
     (tmp_path / "x.kml").write_text("<kml/>")
-    with pytest.raises(FlightError, match="not a flight CSV"):
+    with pytest.raises(FlightError, match="not a flight mapdb reads"):
         read_flight(tmp_path / "x.kml")
 
 

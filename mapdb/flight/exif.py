@@ -1,16 +1,10 @@
-"""Frames of a flight: a folder of photos (EXIF + DJI XMP) or a flight CSV; image loading.
+"""Photos: camera, pose and ground truth from EXIF + DJI XMP headers; still-image loading.
 
-A flight is a list of `Frame` records in flight order. Whole-flight problems (no such path, no
-photos, a CSV without an `image` column) raise `FlightError`; a bad single frame never stops the
-run: its `Frame.status` says what is wrong and `Frame.error` why:
-
-- `Status.UNREADABLE`: the image cannot be opened or is truncated,
-- `Status.MISSING`: a CSV row names an image file that does not exist,
-- `Status.BAD_ROW`: a CSV cell that should be a number does not parse or is out of range.
-
-A readable photo without EXIF is *not* an error: it is a usable frame whose altitude, yaw and
-field of view are unknown (None), so the query can still localize it with a `--gsd` override and
-otherwise reports it as having no scale. Missing GPS only means no ground truth.
+A bad single photo never stops a flight: its `Frame.status` says what is wrong and `Frame.error`
+why (`Status.UNREADABLE`: the image cannot be opened or is truncated). A readable photo without
+EXIF is *not* an error: it is a usable frame whose altitude, yaw and field of view are unknown
+(None), so the query can still localize it with a `--gsd` override and otherwise reports it as
+having no scale. Missing GPS only means no ground truth.
 
 Only Pillow and numpy are used; headers are read without decoding pixels, so reading a flight of
 4000 px photos costs milliseconds per frame.
@@ -18,7 +12,6 @@ Only Pillow and numpy are used; headers are read without decoding pixels, so rea
 
 from __future__ import annotations
 
-import csv
 import logging
 import math
 import re
@@ -36,41 +29,6 @@ from mapdb.types import Frame, Status
 logger = logging.getLogger(__name__)
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff"}
-FLIGHT_COLUMNS = [
-    "image", "timestamp", "alt_agl_m", "yaw_deg", "hfov_deg", "focal_px", "lat", "lon",
-]
-# Optional columns the query reads (schemas/flight.schema.json says what each means).
-ATTITUDE_COLUMNS = ["roll_deg", "pitch_deg"]  # mapdb convention (mapdb.camera)
-GIMBAL_COLUMNS = ["gimbal_yaw_deg", "gimbal_pitch_deg", "gimbal_roll_deg"]  # DJI convention
-CAMERA_COLUMNS = ["cx_px", "cy_px", "k1", "k2", "p1", "p2", "k3"]
-PRIOR_COLUMNS = ["prior_lat", "prior_lon", "prior_sigma_m"]
-FLIGHT_CSV_NAME = "flight.csv"  # a folder holding this file is read as that CSV (simulator output)
-
-# Valid ranges of the numeric CSV columns: (low, high, low_inclusive, high_inclusive); the same
-# ranges are written in schemas/flight.schema.json (a test keeps the two in step).
-CSV_RANGES: dict[str, tuple[float, float, bool, bool]] = {
-    "alt_agl_m": (0.0, math.inf, False, False),
-    "yaw_deg": (-math.inf, math.inf, False, False),
-    "hfov_deg": (0.0, 180.0, False, False),
-    "focal_px": (0.0, math.inf, False, False),
-    "lat": (-90.0, 90.0, True, True),
-    "lon": (-180.0, 180.0, True, True),
-    "roll_deg": (-90.0, 90.0, False, False),
-    "pitch_deg": (-90.0, 90.0, False, False),
-    "gimbal_yaw_deg": (-math.inf, math.inf, False, False),
-    "gimbal_pitch_deg": (-180.0, 180.0, True, True),
-    "gimbal_roll_deg": (-180.0, 180.0, True, True),
-    "cx_px": (-math.inf, math.inf, False, False),
-    "cy_px": (-math.inf, math.inf, False, False),
-    "k1": (-math.inf, math.inf, False, False),
-    "k2": (-math.inf, math.inf, False, False),
-    "p1": (-math.inf, math.inf, False, False),
-    "p2": (-math.inf, math.inf, False, False),
-    "k3": (-math.inf, math.inf, False, False),
-    "prior_lat": (-90.0, 90.0, True, True),
-    "prior_lon": (-180.0, 180.0, True, True),
-    "prior_sigma_m": (0.0, math.inf, False, False),
-}
 MAX_TILT_DEG = 80.0  # a camera tilted further from nadir than this sees the horizon
 
 # Sensor widths (mm) of cameras whose photos span the full sensor width, keyed by EXIF Model.
@@ -95,7 +53,7 @@ _UNIT_MM = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}  # EXIF FocalPlaneResolutionUnit
 # EXIF tag numbers (Pillow exposes them as ints).
 _IFD_EXIF, _IFD_GPS = 0x8769, 0x8825
 _MAKE, _MODEL, _ORIENTATION, _DATETIME = 0x010F, 0x0110, 0x0112, 0x0132
-_DT_ORIGINAL, _OFFSET_ORIGINAL = 0x9003, 0x9011
+_DT_ORIGINAL, _OFFSET_ORIGINAL, _SUBSEC_ORIGINAL = 0x9003, 0x9011, 0x9291
 _FOCAL, _FOCAL_35 = 0x920A, 0xA405
 _FP_XRES, _FP_UNIT = 0xA20E, 0xA210
 _EXIF_W, _EXIF_H = 0xA002, 0xA003
@@ -201,14 +159,18 @@ def _dewarp(text: str) -> Optional[tuple[float, ...]]:
     return tuple(vals) if len(vals) == 9 and None not in vals else None  # type: ignore[return-value]
 
 
-def _iso_time(exif_time: Optional[str], offset: Optional[str]) -> Optional[str]:
-    """EXIF 'YYYY:MM:DD HH:MM:SS' (+ OffsetTimeOriginal) -> ISO 8601; other text kept as is."""
+def _iso_time(exif_time: Optional[str], offset: Optional[str],
+              subsec: Optional[str] = None) -> Optional[str]:
+    """EXIF 'YYYY:MM:DD HH:MM:SS' (+ SubSecTimeOriginal, + OffsetTimeOriginal) -> ISO 8601;
+    other text kept as is."""
     if exif_time is None:
         return None
     try:
         iso = datetime.strptime(exif_time[:19], "%Y:%m:%d %H:%M:%S").isoformat()
     except ValueError:
         return exif_time
+    if subsec and subsec.strip().isdigit():
+        iso += "." + subsec.strip()
     return iso + (offset or "")
 
 
@@ -252,7 +214,8 @@ def read_photo_metadata(path: Path) -> dict:
         exif_width=_num(ifd.get(_EXIF_W)),
         make=_text(exif.get(_MAKE)), model=_text(exif.get(_MODEL)),
         datetime=_iso_time(_text(ifd.get(_DT_ORIGINAL)) or _text(exif.get(_DATETIME)),
-                           _text(ifd.get(_OFFSET_ORIGINAL))),
+                           _text(ifd.get(_OFFSET_ORIGINAL)),
+                           _text(ifd.get(_SUBSEC_ORIGINAL)) if ifd.get(_DT_ORIGINAL) else None),
         orientation=orientation,
         width=raw_h if swap else raw_w, height=raw_w if swap else raw_h,
         raw_width=raw_w, raw_height=raw_h, format=fmt, has_exif=has_exif,
@@ -346,8 +309,8 @@ def check_complete(path: Path) -> None:
         raise _unreadable(path, exc) from None
 
 
-def load_image(frame: Frame, max_side: Optional[int] = None) -> np.ndarray:
-    """The frame's pixels as (H, W, 3) uint8 RGB, EXIF Orientation applied.
+def load_photo(frame: Frame, max_side: Optional[int] = None) -> np.ndarray:
+    """The photo's pixels as (H, W, 3) uint8 RGB, EXIF Orientation applied.
 
     max_side: downscale so the longer side is at most this many pixels; JPEGs are then decoded
     at a reduced DCT scale (Pillow draft) first, which makes 4000 px photos cheap.
@@ -389,7 +352,7 @@ def _to_rgb(img: Image.Image) -> Image.Image:
 # --------------------------------------------------------------------------- flights
 
 
-def _natural_key(name: str) -> list:
+def natural_key(name: str) -> list:
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
@@ -416,7 +379,7 @@ def photo_attitude(meta: dict) -> tuple[Optional[float], Optional[float], Option
     return camera.attitude(r)
 
 
-def _photo_frame(path: Path, name: str) -> Frame:
+def photo_frame(path: Path, name: str) -> Frame:
     """A Frame from one photo's metadata; per-frame problems become Frame.status / error."""
     try:
         meta = read_photo_metadata(path)
@@ -446,174 +409,17 @@ def _photo_frame(path: Path, name: str) -> Frame:
     )
 
 
-def _read_folder(folder: Path) -> list[Frame]:
-    csv_path = folder / FLIGHT_CSV_NAME
-    if csv_path.is_file():
-        logger.info("%s: reading %s for the frames' metadata", folder, FLIGHT_CSV_NAME)
-        return _read_csv(csv_path)
-    photos = sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTS
+def list_photos(folder: Path) -> list[Path]:
+    """The photos of a folder sorted by name (numbers in names compare as numbers)."""
+    photos = sorted((p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXTS
                      and p.is_file() and not p.name.startswith(".")),  # skip macOS ._ files
-                    key=lambda p: _natural_key(p.name))
+                    key=lambda p: natural_key(p.name))
     if not photos:
         raise FlightError(f"{folder}: no photos ({', '.join(sorted(IMAGE_EXTS))}) in this folder; "
                           "point at the folder holding the images or at a flight CSV")
-    return [_photo_frame(p, p.name) for p in photos]
+    return photos
 
 
-def _parse_cell(column: str, text: str) -> tuple[Optional[float], Optional[str]]:
-    """(value, problem) of one numeric CSV cell; an empty cell is (None, None)."""
-    text = text.strip()
-    if not text:
-        return None, None
-    try:
-        v = float(text)
-    except ValueError:
-        return None, f"{column}={text!r} is not a number"
-    lo, hi, lo_inc, hi_inc = CSV_RANGES[column]
-    ok = math.isfinite(v) and (v >= lo if lo_inc else v > lo) and (v <= hi if hi_inc else v < hi)
-    if not ok:
-        return None, f"{column}={text!r} is out of range"
-    return v, None
-
-
-def _csv_attitude(v: dict) -> tuple[Optional[float], Optional[float], Optional[float]]:
-    """(yaw, roll, pitch), mapdb convention, from the row's yaw/roll/pitch columns, else from its
-    DJI gimbal columns; None where unknown."""
-    yaw = v["yaw_deg"] if v["yaw_deg"] is not None else v["gimbal_yaw_deg"]
-    if v["roll_deg"] is not None or v["pitch_deg"] is not None or v["gimbal_pitch_deg"] is None:
-        roll, pitch = v["roll_deg"], v["pitch_deg"]
-        if (roll is None) != (pitch is None):  # one tilt logged: the other is level
-            roll, pitch = roll or 0.0, pitch or 0.0
-        return (None if yaw is None else yaw % 360.0), roll, pitch
-    g = camera.from_aerospace(yaw or 0.0, v["gimbal_pitch_deg"], v["gimbal_roll_deg"] or 0.0)
-    y, roll, pitch = camera.attitude(g)
-    return (None if yaw is None else y), roll, pitch
-
-
-def _bad_frame(status: Status, msg: str, **fields) -> Frame:
-    logger.warning("%s: %s", status, msg)
-    return Frame(**fields, status=status, error=msg)
-
-
-def _csv_frame(csv_path: Path, line: int, row: dict) -> Frame:
-    name = (row.get("image") or "").strip()
-    where = f"{csv_path.name} line {line}"
-    if not name:
-        return _bad_frame(Status.BAD_ROW, f"{where}: empty image cell; give the image path",
-                          name=f"<{where}>", path=csv_path)
-    path = csv_path.parent / name
-    values: dict[str, Optional[float]] = {}
-    problems = []
-    for col in CSV_RANGES:
-        values[col], problem = _parse_cell(col, row.get(col) or "")
-        if problem:
-            problems.append(problem)
-    for a, b in (("lat", "lon"), ("prior_lat", "prior_lon"), ("cx_px", "cy_px")):
-        if (values[a] is None) != (values[b] is None) and not problems:
-            problems.append(f"{a} and {b} must be given together")
-    yaw, roll, pitch = _csv_attitude(values)
-    if roll is not None and camera.tilt_deg(roll, pitch) > MAX_TILT_DEG and not problems:
-        problems.append(f"the attitude (roll {roll:g}, pitch {pitch:g}) looks "
-                        f"{camera.tilt_deg(roll, pitch):.0f} deg from nadir, above "
-                        f"{MAX_TILT_DEG:g}")
-    dist = [values[k] for k in ("k1", "k2", "p1", "p2", "k3")]
-    fields = dict(
-        name=name, path=path, timestamp=(row.get("timestamp") or "").strip() or None,
-        alt_agl_m=values["alt_agl_m"], yaw_deg=yaw, roll_deg=roll, pitch_deg=pitch,
-        hfov_deg=values["hfov_deg"], focal_px=values["focal_px"],
-        cx_px=values["cx_px"], cy_px=values["cy_px"],
-        distortion=tuple(v or 0.0 for v in dist) if any(v is not None for v in dist) else None,
-        prior_lat=values["prior_lat"], prior_lon=values["prior_lon"],
-        prior_sigma_m=values["prior_sigma_m"], gt_lat=values["lat"], gt_lon=values["lon"],
-    )
-    if problems:
-        return _bad_frame(Status.BAD_ROW, f"{where}: {'; '.join(problems)}; fix the cell or "
-                          "leave it empty", **fields)
-    if not path.is_file():
-        return _bad_frame(Status.MISSING, f"{where}: {path} not found (image paths are relative "
-                          "to the CSV's folder)", **fields)
-    try:
-        meta = read_photo_metadata(path)
-        check_complete(path)
-    except FrameError as exc:
-        return _bad_frame(exc.status, str(exc), **fields)
-    return Frame(**fields, width=meta["width"], height=meta["height"])
-
-
-def _read_csv(csv_path: Path) -> list[Frame]:
-    try:
-        with open(csv_path, newline="", encoding="utf-8-sig") as f:
-            reader = csv.DictReader(f)
-            header = [c.strip() for c in (reader.fieldnames or [])]
-            reader.fieldnames = header
-            if "image" not in header:
-                found = ", ".join(header) if header else "none"
-                raise FlightError(f"{csv_path}: no 'image' column (found: {found}); the header "
-                                  f"must name the columns, e.g. {','.join(FLIGHT_COLUMNS)}")
-            rows = [(reader.line_num, r) for r in reader]
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise FlightError(f"{csv_path}: unreadable flight CSV ({exc}); write it as UTF-8 "
-                          "comma-separated text with a header row") from None
-    if not rows:
-        raise FlightError(f"{csv_path}: no rows after the header; add one row per image")
-    return [_csv_frame(csv_path, line, row) for line, row in rows]
-
-
-def read_flight(path: Path) -> list[Frame]:
-    """All frames of a flight in order: a folder of photos, a flight CSV, or one photo.
-
-    A folder is read as its `flight.csv` when it has one, else as its photos sorted by name
-    (numbers in names compare as numbers). Raises FlightError when the flight as a whole is
-    unusable; a bad frame gets `Frame.status` instead.
-    """
-    path = Path(path)
-    if path.is_dir():
-        frames = _read_folder(path)
-    elif path.is_file() and path.suffix.lower() == ".csv":
-        frames = _read_csv(path)
-    elif path.is_file() and path.suffix.lower() in IMAGE_EXTS:
-        frames = [_photo_frame(path, path.name)]
-    elif path.exists():
-        raise FlightError(f"{path}: not a flight CSV, a photo or a folder of photos; give one of "
-                          "those")
-    else:
-        raise FlightError(f"{path}: no such file or folder; give a folder of photos or a flight "
-                          "CSV")
-    bad = sum(f.status is not None for f in frames)
-    logger.info("%s: %d frames, %d with errors", path, len(frames), bad)
-    return frames
-
-
-def _cell(value: Any) -> str:
-    if value is None:
-        return ""
-    if isinstance(value, (float, np.floating)):
-        value = float(value)  # repr of a numpy scalar is 'np.float64(...)'
-        return "" if not math.isfinite(value) else repr(value)
-    if isinstance(value, Path):
-        return value.as_posix()
-    return str(value)
-
-
-def write_flight_csv(rows: Iterable[dict], path: Path) -> None:
-    """Write a flight CSV: FLIGHT_COLUMNS first, then extra keys in first-seen order.
-
-    None (or NaN) becomes an empty cell; floats keep their full precision.
-    """
-    rows = list(rows)
-    path = Path(path)
-    extras: list[str] = []
-    for i, row in enumerate(rows):
-        if not row.get("image"):
-            raise FlightError(f"{path}: row {i} has no 'image'; every row needs the image path")
-        extras += [k for k in row if k not in FLIGHT_COLUMNS and k not in extras]
-    columns = FLIGHT_COLUMNS + extras
-    try:
-        with open(path, "w", newline="", encoding="utf-8") as f:
-            writer = csv.writer(f, lineterminator="\n")
-            writer.writerow(columns)
-            for row in rows:
-                writer.writerow([_cell(row.get(c)) for c in columns])
-    except OSError as exc:
-        raise FlightError(f"{path}: cannot write the flight CSV ({exc}); check the folder") \
-            from None
+def read_photos(folder: Path) -> list[Frame]:
+    """One Frame per photo of `folder`, in name order."""
+    return [photo_frame(p, p.name) for p in list_photos(folder)]
