@@ -155,6 +155,80 @@ def _conf_option(text: str | None) -> dict:
     return data
 
 
+# -- flight inputs: one set of options for `query` and `flight`, passed to mapdb.flight.read_flight
+def _fps(text: str | None):
+    if text is None or text.strip().lower() == "all":
+        return None if text is None else "all"
+    try:
+        v = float(text)
+    except ValueError:
+        v = 0.0
+    if not v > 0:
+        raise click.BadParameter(f"expected a positive rate or 'all', got {text!r}",
+                                 param_hint="--fps")
+    return v
+
+
+_FLIGHT_OPTIONS = [
+    click.option("--flight-format", "kind", default=None,
+                 type=click.Choice(["photos", "csv", "video", "ulog", "dataflash"]),
+                 help="Input kind of FLIGHT (default: detected from the path)."),
+    click.option("--srt", type=click.Path(path_type=Path), default=None,
+                 help="DJI SRT telemetry of a video FLIGHT (default: the .SRT beside it)."),
+    click.option("--images", type=click.Path(path_type=Path), default=None,
+                 help="Folder of the photos of a ULog / DataFlash FLIGHT."),
+    click.option("--fps", "fps_text", default=None,
+                 help="Video frames per second to use, or 'all' (default: 2, what the query "
+                 "sustains on a CPU)."),
+    click.option("--hfov", type=float, default=None,
+                 help="Horizontal field of view, degrees (fills or overrides the flight's)."),
+    click.option("--focal-px", type=float, default=None,
+                 help="Focal length in pixels of the full frame (fills or overrides)."),
+    click.option("--camera", "camera_file", type=click.Path(path_type=Path), default=None,
+                 help="Camera calibration JSON (OpenCV layout: K, distortion, image size)."),
+    click.option("--time-offset", type=float, default=None,
+                 help="Seconds to add to the photos' EXIF times to get UTC (default: estimated)."),
+]
+
+
+def flight_options(fn):
+    for opt in reversed(_FLIGHT_OPTIONS):
+        fn = opt(fn)
+    return fn
+
+
+def _flight_kwargs(kind, srt, images, fps_text, hfov, focal_px, camera_file, time_offset) -> dict:
+    return dict(kind=kind, srt=srt, images=images, fps=_fps(fps_text), hfov=hfov,
+                focal_px=focal_px, camera=camera_file, time_offset=time_offset)
+
+
+@main.command("flight")
+@click.argument("flight_path", metavar="FLIGHT", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out", required=True, type=click.Path(path_type=Path),
+              help="Flight CSV to write.")
+@flight_options
+@overwrite_opt
+@clean_errors
+def flight_cmd(flight_path, out, kind, srt, images, fps_text, hfov, focal_px, camera_file,
+               time_offset, overwrite):
+    """Export FLIGHT (photos, CSV, video + SRT, ULog or DataFlash + photos) as a flight CSV.
+
+    \b
+    Examples:
+      $ mapdb flight DJI_0042.MP4 -o flight.csv --fps 1 --hfov 82
+      $ mapdb flight log.ulg --images photos/ -o flight.csv
+      $ mapdb flight 00000042.BIN --images photos/ -o flight.csv --camera cam.json
+    """
+    from mapdb.flight import export_flight
+
+    frames = export_flight(flight_path, out, overwrite=overwrite, **_flight_kwargs(
+        kind, srt, images, fps_text, hfov, focal_px, camera_file, time_offset))
+    bad = sum(f.status is not None for f in frames)
+    located = sum(f.gt_lat is not None for f in frames)
+    click.echo(f"wrote {out}: {len(frames)} frames, {located} with a position, {bad} with "
+               "problems (see its 'problem' column)")
+
+
 @main.command()
 @click.argument("pack", type=click.Path(path_type=Path))
 @click.argument("flight", type=click.Path(path_type=Path))
@@ -185,20 +259,25 @@ def _conf_option(text: str | None) -> dict:
 @click.option("--resume", is_flag=True, help="Keep the rows already in the -o fixes.csv and "
               "localize only the frames after them.")
 @click.option("--profile", is_flag=True, help="Per-stage milliseconds in fixes.csv and a summary.")
+@flight_options
 @threads_opt
 @device_opt
 @overwrite_opt
 @clean_errors(interrupted="every fix made so far is in the -o fixes.csv; run the same command "
               "with --resume to continue")
 def query(pack, flight, fixes, geojson, kml, top_k, gsd, min_inliers, rotations, sweep, coarse,
-          head, weights, conf_text, resume, profile, threads, device, overwrite):
-    """Localize every frame of FLIGHT (a folder of photos or a flight CSV) against PACK.
+          head, weights, conf_text, resume, profile, kind, srt, images, fps_text, hfov, focal_px,
+          camera_file, time_offset, threads, device, overwrite):
+    """Localize every frame of FLIGHT (photos, a flight CSV, a video + SRT, a ULog or
+    DataFlash log + --images) against PACK.
 
     \b
     Examples:
       $ mapdb query area.h5 photos/ -o fixes.csv --geojson track.geojson
       $ mapdb query area.h5 flight.csv -o fixes.csv --top-k 1 --profile
       $ mapdb query area.h5 flight.csv -o fixes.csv --resume   # after Ctrl-C
+      $ mapdb query area.h5 DJI_0042.MP4 -o fixes.csv --fps 1 --hfov 82
+      $ mapdb query area.h5 log.ulg --images photos/ -o fixes.csv
     """
     from mapdb.query import QueryConf, format_summary
     from mapdb.query import query as run_query
@@ -208,7 +287,9 @@ def query(pack, flight, fixes, geojson, kml, top_k, gsd, min_inliers, rotations,
                                       weights=weights).items() if v is not None}
     conf = QueryConf.from_dict({**_conf_option(conf_text), **options})
     result = run_query(pack, flight, fixes, geojson=geojson, kml=kml, conf=conf, profile=profile,
-                       threads=threads, device=device, overwrite=overwrite, resume=resume)
+                       threads=threads, device=device, overwrite=overwrite, resume=resume,
+                       flight_options=_flight_kwargs(kind, srt, images, fps_text, hfov, focal_px,
+                                                     camera_file, time_offset))
     click.echo(format_summary(result, profile=profile))
 
 

@@ -226,6 +226,19 @@ def body_to_camera(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray,
     return out
 
 
+def merge_tracks(tracks: list[Optional[Track]]) -> Track:
+    """One Track over the union of the sample times; each column NaN where its topic has none."""
+    tracks = [tr for tr in tracks if tr is not None and len(tr)]
+    t = np.concatenate([tr.t for tr in tracks]) if tracks else np.zeros(0)
+    cols = {c: np.full(len(t), np.nan) for c in COLUMNS}
+    i = 0
+    for tr in tracks:
+        for c, v in tr.columns.items():
+            cols[c][i:i + len(tr)] = v
+        i += len(tr)
+    return Track(t, cols, frozenset({"yaw"}))
+
+
 def _value(log: FlightLog, name: str, t: float, k: Optional[int]) -> Optional[float]:
     if k is not None and log.events is not None and name in log.events.columns:
         v = log.events.columns[name][k]
