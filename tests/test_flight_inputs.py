@@ -137,30 +137,33 @@ def test_mavic3_style_brackets_with_gimbal_and_rel_alt(tmp_path):
 VIDEO_FPS = 5.0
 
 
-@pytest.fixture
-def video_flight(make_geotiff, tmp_path):
-    """Frames rendered by mapdb.simulate, written as an MP4 (OpenCV) with a P4 RTK style SRT:
-    (video path, simulated CSV rows as dicts, the source RGB frames)."""
+def make_video_flight(tif: Path, out: Path, size=(160, 120), alt=60.0, n=8):
+    """Frames rendered by mapdb.simulate over `tif`, written as an MP4 (OpenCV) with a P4 RTK
+    style SRT: (video path, simulated CSV rows as dicts, the source RGB frames)."""
     import csv
 
     from mapdb.simulate import simulate
 
-    tif = make_geotiff(size=(768, 768), res=0.5)
-    csv_path = simulate(tif, tmp_path / "sim", pattern="straight", n_frames=8, alt_m=60,
-                        hfov_deg=60, size=(160, 120), seed=3, tilt_deg=0, appearance={},
+    csv_path = simulate(tif, out / "sim", pattern="straight", n_frames=n, alt_m=alt,
+                        hfov_deg=60, size=size, seed=3, tilt_deg=0, appearance={},
                         jpeg_quality=95)
     rows = list(csv.DictReader(open(csv_path)))
     frames = [np.asarray(Image.open(csv_path.parent / r["image"]).convert("RGB")) for r in rows]
-    video = tmp_path / "DJI_0001.MP4"
-    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), VIDEO_FPS, (160, 120))
+    video = out / "DJI_0001.MP4"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), VIDEO_FPS, size)
     for f in frames:
         w.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
     w.release()
     samples = [dict(t=i / VIDEO_FPS, t1=(i + 1) / VIDEO_FPS, lat=float(r["lat"]),
                     lon=float(r["lon"]), h=float(r["alt_agl_m"]), yaw=float(r["yaw_deg"]),
                     gpitch=-90.0) for i, r in enumerate(rows)]
-    (tmp_path / "DJI_0001.SRT").write_text(p4rtk_srt(samples), encoding="utf-8")
+    (out / "DJI_0001.SRT").write_text(p4rtk_srt(samples), encoding="utf-8")
     return video, rows, frames
+
+
+@pytest.fixture
+def video_flight(make_geotiff, tmp_path):
+    return make_video_flight(make_geotiff(size=(768, 768), res=0.5), tmp_path)
 
 
 def test_video_with_srt_end_to_end(video_flight):
@@ -535,3 +538,38 @@ def test_garbage_dataflash_is_one_line(tmp_path):
     r = cli_run("-qq", "flight", tmp_path / "x.bin", "--images", tmp_path / "photos", "-o",
                 tmp_path / "o.csv")
     assert "DataFlash" in one_error_line(r)
+
+
+# --------------------------------------------------------------------------- query over a video
+def test_query_reads_a_video_flight_with_its_options(tmp_path):
+    """`mapdb query` over MP4 + SRT localizes the frames the same flight CSV localizes."""
+    import csv
+
+    import rasterio
+    from test_query import CROP, MAP_PX, SAMPLE, _write_map
+
+    if not SAMPLE.is_file():
+        pytest.skip(f"{SAMPLE} missing; run python tools/make_sample_map.py")
+    r0, c0 = CROP
+    with rasterio.open(SAMPLE) as src:
+        rgb = src.read([1, 2, 3], window=((r0, r0 + MAP_PX), (c0, c0 + MAP_PX))).transpose(1, 2, 0)
+    tif = _write_map(tmp_path / "map.tif", rgb)
+    video, rows, _ = make_video_flight(tif, tmp_path, size=(320, 240), alt=100.0, n=4)
+    pack = tmp_path / "area.h5"
+    assert cli_run("-qq", "build", tif, "-o", pack, "--tile-px", 256, "--threads", 1).exit_code == 0
+    runs = {}
+    for name, flight, extra in (("video", video, ["--fps", "all", "--hfov", 60]),
+                                ("csv", tmp_path / "sim" / "flight.csv", [])):
+        fixes = tmp_path / f"fixes_{name}.csv"
+        r = cli_run("-qq", "query", pack, flight, "-o", fixes, "--threads", 1, *extra)
+        assert r.exit_code == 0, r.output
+        runs[name] = list(csv.DictReader(open(fixes)))
+    assert [g["image"] for g in runs["video"]] == [f"DJI_0001.MP4#t={i / VIDEO_FPS:.3f}"
+                                                   for i in range(len(rows))]
+    ok = [g["status"] == "ok" for g in runs["video"]]
+    assert sum(ok) >= sum(g["status"] == "ok" for g in runs["csv"]) - 1 and sum(ok) >= 2, ok
+    for g, row in zip(runs["video"], rows):
+        if g["status"] == "ok":
+            assert abs(float(g["lat"]) - float(row["lat"])) < 5e-5  # ~5 m
+    r = cli_run("-qq", "query", pack, video, "-o", tmp_path / "f2.csv", "--images", tmp_path)
+    assert "--images applies to ulog / dataflash flights" in one_error_line(r)
