@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Optional
 
 import numpy as np
 
@@ -408,7 +408,3 @@ def check_overlap(name: str, span: tuple[float, float], other: str,
         raise FlightError(f"{name} covers {span[0]:.2f} .. {span[1]:.2f} s but {other} covers "
                           f"{other_span[0]:.2f} .. {other_span[1]:.2f} s: they do not overlap; "
                           "give the telemetry recorded with this flight")
-
-
-def nan_to_none(values: Sequence[float]) -> list[Optional[float]]:
-    return [float(v) if np.isfinite(v) else None for v in values]
