@@ -116,12 +116,17 @@ def main(verbose: int, quiet: int) -> None:
 @click.option("--index", "index_kind", type=click.Choice(["auto", "flat", "ivfpq"]), default="auto",
               show_default=True, help="FAISS index: exact inner product, or IVF-PQ for large packs.")
 @click.option("--batch-size", type=int, default=8, show_default=True)
+@click.option("--dem", type=click.Path(path_type=Path), default=None,
+              help="Terrain model (GeoTIFF, any CRS, heights in metres): tiles store heights so "
+              "camera poses are solved over relief.")
+@click.option("--dem-scale", type=click.FloatRange(min=0, min_open=True), default=1.0,
+              show_default=True, help="Multiply DEM values by this to get metres (0.3048 for feet).")
 @threads_opt
 @device_opt
 @overwrite_opt
 @clean_errors
 def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, weights, index_kind,
-          batch_size, threads, device, overwrite):
+          batch_size, dem, dem_scale, threads, device, overwrite):
     """Build a pack from GeoTIFF mosaics (or VRTs).
 
     \b
@@ -135,7 +140,7 @@ def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, we
     out = run_build(list(inputs), pack, crs=crs, gsd=_floats(gsd), tile_px=tile_px, overlap=overlap,
                     min_valid=min_valid, bands=_ints(bands), preset=preset, weights=weights,
                     index=index_kind, batch_size=batch_size, threads=threads, device=device,
-                    overwrite=overwrite)
+                    overwrite=overwrite, dem=dem, dem_scale=dem_scale)
     click.echo(format_info(info(out)))
 
 
@@ -154,6 +159,80 @@ def _conf_option(text: str | None) -> dict:
         raise click.BadParameter(f"{text!r}: give a JSON object of query conf keys",
                                  param_hint="--conf")
     return data
+
+
+# -- flight inputs: one set of options for `query` and `flight`, passed to mapdb.flight.read_flight
+def _fps(text: str | None):
+    if text is None or text.strip().lower() == "all":
+        return None if text is None else "all"
+    try:
+        v = float(text)
+    except ValueError:
+        v = 0.0
+    if not v > 0:
+        raise click.BadParameter(f"expected a positive rate or 'all', got {text!r}",
+                                 param_hint="--fps")
+    return v
+
+
+_FLIGHT_OPTIONS = [
+    click.option("--flight-format", "kind", default=None,
+                 type=click.Choice(["photos", "csv", "video", "ulog", "dataflash"]),
+                 help="Input kind of FLIGHT (default: detected from the path)."),
+    click.option("--srt", type=click.Path(path_type=Path), default=None,
+                 help="DJI SRT telemetry of a video FLIGHT (default: the .SRT beside it)."),
+    click.option("--images", type=click.Path(path_type=Path), default=None,
+                 help="Folder of the photos of a ULog / DataFlash FLIGHT."),
+    click.option("--fps", "fps_text", default=None,
+                 help="Video frames per second to use, or 'all' (default: 2, what the query "
+                 "sustains on a CPU)."),
+    click.option("--hfov", type=float, default=None,
+                 help="Horizontal field of view, degrees (fills or overrides the flight's)."),
+    click.option("--focal-px", type=float, default=None,
+                 help="Focal length in pixels of the full frame (fills or overrides)."),
+    click.option("--camera", "camera_file", type=click.Path(path_type=Path), default=None,
+                 help="Camera calibration JSON (OpenCV layout: K, distortion, image size)."),
+    click.option("--time-offset", type=float, default=None,
+                 help="Seconds to add to the photos' EXIF times to get UTC (default: estimated)."),
+]
+
+
+def flight_options(fn):
+    for opt in reversed(_FLIGHT_OPTIONS):
+        fn = opt(fn)
+    return fn
+
+
+def _flight_kwargs(kind, srt, images, fps_text, hfov, focal_px, camera_file, time_offset) -> dict:
+    return dict(kind=kind, srt=srt, images=images, fps=_fps(fps_text), hfov=hfov,
+                focal_px=focal_px, camera=camera_file, time_offset=time_offset)
+
+
+@main.command("flight")
+@click.argument("flight_path", metavar="FLIGHT", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out", required=True, type=click.Path(path_type=Path),
+              help="Flight CSV to write.")
+@flight_options
+@overwrite_opt
+@clean_errors
+def flight_cmd(flight_path, out, kind, srt, images, fps_text, hfov, focal_px, camera_file,
+               time_offset, overwrite):
+    """Export FLIGHT (photos, CSV, video + SRT, ULog or DataFlash + photos) as a flight CSV.
+
+    \b
+    Examples:
+      $ mapdb flight DJI_0042.MP4 -o flight.csv --fps 1 --hfov 82
+      $ mapdb flight log.ulg --images photos/ -o flight.csv
+      $ mapdb flight 00000042.BIN --images photos/ -o flight.csv --camera cam.json
+    """
+    from mapdb.flight import export_flight
+
+    frames = export_flight(flight_path, out, overwrite=overwrite, **_flight_kwargs(
+        kind, srt, images, fps_text, hfov, focal_px, camera_file, time_offset))
+    bad = sum(f.status is not None for f in frames)
+    located = sum(f.gt_lat is not None for f in frames)
+    click.echo(f"wrote {out}: {len(frames)} frames, {located} with a position, {bad} with "
+               "problems (see its 'problem' column)")
 
 
 @main.command()
@@ -187,20 +266,25 @@ def _conf_option(text: str | None) -> dict:
 @click.option("--resume", is_flag=True, help="Keep the rows already in the -o fixes.csv and "
               "localize only the frames after them.")
 @click.option("--profile", is_flag=True, help="Per-stage milliseconds in fixes.csv and a summary.")
+@flight_options
 @threads_opt
 @device_opt
 @overwrite_opt
 @clean_errors(interrupted="every fix made so far is in the -o fixes.csv; run the same command "
               "with --resume to continue")
 def query(pack, flight, fixes, geojson, kml, gpx, top_k, gsd, min_inliers, rotations, sweep, coarse,
-          head, weights, conf_text, resume, profile, threads, device, overwrite):
-    """Localize every frame of FLIGHT (a folder of photos or a flight CSV) against PACK.
+          head, weights, conf_text, resume, profile, kind, srt, images, fps_text, hfov, focal_px,
+          camera_file, time_offset, threads, device, overwrite):
+    """Localize every frame of FLIGHT (photos, a flight CSV, a video + SRT, a ULog or
+    DataFlash log + --images) against PACK.
 
     \b
     Examples:
       $ mapdb query area.h5 photos/ -o fixes.csv --geojson track.geojson
       $ mapdb query area.h5 flight.csv -o fixes.csv --top-k 1 --profile
       $ mapdb query area.h5 flight.csv -o fixes.csv --resume   # after Ctrl-C
+      $ mapdb query area.h5 DJI_0042.MP4 -o fixes.csv --fps 1 --hfov 82
+      $ mapdb query area.h5 log.ulg --images photos/ -o fixes.csv
     """
     from mapdb.query import QueryConf, format_summary
     from mapdb.query import query as run_query
@@ -211,7 +295,9 @@ def query(pack, flight, fixes, geojson, kml, gpx, top_k, gsd, min_inliers, rotat
     conf = QueryConf.from_dict({**_conf_option(conf_text), **options})
     result = run_query(pack, flight, fixes, geojson=geojson, kml=kml, gpx=gpx, conf=conf,
                        profile=profile, threads=threads, device=device, overwrite=overwrite,
-                       resume=resume)
+                       resume=resume,
+                       flight_options=_flight_kwargs(kind, srt, images, fps_text, hfov, focal_px,
+                                                     camera_file, time_offset))
     click.echo(format_summary(result, profile=profile))
 
 
@@ -267,10 +353,19 @@ def _messages(text: str) -> tuple:
               "altitude as frame priors.")
 @click.option("--nmea", default=None, help="Also send NMEA GGA + RMC: udp:HOST:PORT or a serial "
               "port /dev/ttyUSB0[:BAUD].")
-@click.option("--hfov", type=click.FloatRange(0, 180, min_open=True, max_open=True), default=None,
+@click.option("--srt", type=click.Path(path_type=Path), default=None,
+              help="DJI SRT telemetry of a video SOURCE (default: the .SRT beside it).")
+@click.option("--log", "log_path", type=click.Path(path_type=Path), default=None,
+              help="PX4 ULog or ArduPilot DataFlash log whose attitude and height are the "
+              "frames' priors (matched by time through its GPS clock).")
+@click.option("--time-offset", type=float, default=None,
+              help="Seconds to add to the photos' EXIF times to get UTC (with --log).")
+@click.option("--hfov", type=float, default=None,
               help="Horizontal field of view, degrees (fills or overrides the frames').")
-@click.option("--focal-px", type=click.FloatRange(min=0, min_open=True), default=None,
+@click.option("--focal-px", type=float, default=None,
               help="Focal length in pixels of the full frame (fills or overrides).")
+@click.option("--camera", "camera_file", type=click.Path(path_type=Path), default=None,
+              help="Camera calibration JSON (OpenCV layout: K, distortion, image size).")
 @click.option("--alt", "alt_m", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Height above the map, m, for frames neither their metadata nor the "
               "autopilot tells.")
@@ -295,8 +390,9 @@ def _messages(text: str) -> tuple:
 @clean_errors(interrupted="the outputs hold every fix made before the stop")
 def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
             mavlink_messages, mavlink_frame, mavlink_sysid, origin_text, ground_amsl, mount,
-            camera_yaw, no_priors, nmea, hfov, focal_px, alt_m, existing, keep_all, idle_stop_s,
-            max_frames, top_k, weights, conf_text, profile, threads, device, overwrite):
+            camera_yaw, no_priors, nmea, srt, log_path, time_offset, hfov, focal_px, camera_file,
+            alt_m, existing, keep_all, idle_stop_s, max_frames, top_k, weights, conf_text, profile,
+            threads, device, overwrite):
     """Localize frames as they arrive from SOURCE and send each fix on (MAVLink, NMEA).
 
     Frames that arrive faster than the localizer keeps up are dropped (the newest wins); every
@@ -306,7 +402,7 @@ def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
     Examples:
       $ mapdb run area.h5 --source /mnt/camera/ --mavlink udpout:127.0.0.1:14550 --hfov 82
       $ mapdb run area.h5 --source rtsp://192.168.1.10/live --mavlink /dev/ttyAMA0,921600
-      $ mapdb run area.h5 --source flight.mp4 --alt 120 --hfov 70 --gpx track.gpx --nmea udp:127.0.0.1:10110
+      $ mapdb run area.h5 --source DJI_0042.MP4 --gpx track.gpx --nmea udp:127.0.0.1:10110
     """
     from mapdb.link import CameraOptions, MavlinkOptions, format_summary
     from mapdb.link import run as run_live
@@ -320,8 +416,9 @@ def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
                              frame=mavlink_frame, sysid=mavlink_sysid,
                              origin=_latlon_alt(origin_text), mount=mount,
                              camera_yaw_deg=camera_yaw, priors=not no_priors)
-    result = run_live(pack, source, conf=conf, camera=CameraOptions(hfov, focal_px, alt_m),
-                      mavlink=mav, nmea=nmea, ground_amsl_m=ground_amsl, fixes_path=fixes,
+    result = run_live(pack, source, conf=conf,
+                      camera=CameraOptions(hfov, focal_px, camera_file, alt_m), srt=srt,
+                      log=log_path, time_offset_s=time_offset, mavlink=mav, nmea=nmea, ground_amsl_m=ground_amsl, fixes_path=fixes,
                       geojson=geojson, kml=kml, gpx=gpx, stats_path=stats_path, profile=profile,
                       keep_all=keep_all, existing=existing, idle_stop_s=idle_stop_s,
                       max_frames=max_frames, threads=threads, device=device, overwrite=overwrite)
@@ -364,9 +461,18 @@ def eval_cmd(fixes, flights, json_out, plots, map_path):
 @click.option("--hfov", type=float, default=60.0, show_default=True, help="Horizontal FOV, degrees.")
 @click.option("--size", default="640x480", show_default=True, help="Image size WxH.")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--tilt", "tilt_deg", type=click.FloatRange(0, 30), default=3.0, show_default=True,
+              help="Camera roll and pitch drawn per frame in [-TILT, TILT] degrees (0 = nadir).")
+@click.option("--attitude-noise", type=click.FloatRange(0, 10), default=0.0, show_default=True,
+              help="Noise (1-sigma, degrees) of the logged roll/pitch; the truth is kept too.")
+@click.option("--dem", type=click.Path(path_type=Path), default=None,
+              help="Render over this terrain model (heights in metres); --alt is above it.")
+@click.option("--dem-scale", type=click.FloatRange(min=0, min_open=True), default=1.0,
+              show_default=True, help="Multiply DEM values by this to get metres.")
 @overwrite_opt
 @clean_errors
-def simulate(geotiff, out_dir, pattern, length_m, n_frames, alt_m, hfov, size, seed, overwrite):
+def simulate(geotiff, out_dir, pattern, length_m, n_frames, alt_m, hfov, size, seed, tilt_deg,
+             attitude_noise, dem, dem_scale, overwrite):
     """Render the frames a downward camera would see over GEOTIFF, with ground truth.
 
     \b
@@ -382,7 +488,8 @@ def simulate(geotiff, out_dir, pattern, length_m, n_frames, alt_m, hfov, size, s
         raise click.BadParameter("expected --size WxH and --alt M or MIN:MAX") from None
     csv_path = run_simulate(geotiff, out_dir, pattern=pattern, length_m=length_m, n_frames=n_frames,
                             alt_m=alt if len(alt) > 1 else alt[0], hfov_deg=hfov, size=(w, h),
-                            seed=seed, overwrite=overwrite)
+                            seed=seed, overwrite=overwrite, tilt_deg=tilt_deg,
+                            attitude_noise_deg=attitude_noise, dem=dem, dem_scale=dem_scale)
     click.echo(f"wrote {csv_path}")
 
 

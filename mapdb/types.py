@@ -122,6 +122,7 @@ class Frame:
     path: Path
     timestamp: Optional[str] = None
     alt_agl_m: Optional[float] = None  # height above ground (DJI RelativeAltitude)
+    alt_amsl_m: Optional[float] = None  # height in the terrain model's datum (with a DEM pack)
     yaw_deg: Optional[float] = None  # camera heading, degrees clockwise from north (a prior)
     hfov_deg: Optional[float] = None  # horizontal field of view of the full image
     focal_px: Optional[float] = None  # focal length in pixels of the full image
@@ -139,6 +140,7 @@ class Frame:
     prior_sigma_m: Optional[float] = None  # its 1-sigma horizontal uncertainty, metres
     status: Optional[Status] = None  # set when the frame cannot be localized at all
     error: Optional[str] = None  # why (names the file or row and the fix)
+    video_time_s: Optional[float] = None  # a video frame: its time in `path`, seconds
 
     def hfov(self) -> Optional[float]:
         """Horizontal field of view in degrees from hfov or focal_px, None when unknown."""

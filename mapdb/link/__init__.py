@@ -26,7 +26,7 @@ from typing import Any, Mapping, Optional, Sequence, Union
 from mapdb.errors import InputError
 from mapdb.link import priors as prior_sources
 from mapdb.link.mavlink import LinkError, MavlinkLink, MavlinkOptions
-from mapdb.link.sources import FrameSlot, LiveFrame, feed, open_source
+from mapdb.link.sources import FrameSlot, LiveFrame, VideoSource, feed, open_source
 from mapdb.link.stats import FrameRecord, format_summary, summary, write_stats
 from mapdb.types import Fix, Frame
 
@@ -37,22 +37,26 @@ logger = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class CameraOptions:
-    """Camera facts for frames that do not carry them (same meaning as `mapdb query`'s)."""
+    """Camera facts for the frames, as `mapdb query` takes them (`mapdb.flight.intrinsics`):
+    `camera_file` (an OpenCV calibration), then `hfov_deg` or `focal_px` over its focal length,
+    fill or override what a frame says; `alt_m` only fills a height nothing else gives."""
 
-    hfov_deg: Optional[float] = None  # overrides the frames' field of view
-    focal_px: Optional[float] = None  # ... or their focal length, pixels of the full frame
-    alt_m: Optional[float] = None  # height above the map when neither frame nor telemetry says
+    hfov_deg: Optional[float] = None
+    focal_px: Optional[float] = None
+    camera_file: Optional[Path] = None
+    alt_m: Optional[float] = None
 
     def __post_init__(self) -> None:
-        if self.hfov_deg is not None and self.focal_px is not None:
-            raise InputError("give --hfov or --focal-px, not both")
+        from mapdb.flight import intrinsics
+
+        intrinsics.apply([], self.hfov_deg, self.focal_px)  # range checks, one line each
+        if self.camera_file is not None:
+            intrinsics.load_camera(self.camera_file)  # an unusable file fails before the run
 
     def apply(self, frame: Frame) -> Frame:
-        if self.hfov_deg is not None:
-            return replace(frame, hfov_deg=self.hfov_deg, focal_px=None)
-        if self.focal_px is not None:
-            return replace(frame, focal_px=self.focal_px, hfov_deg=None)
-        return frame
+        from mapdb.flight import intrinsics
+
+        return intrinsics.apply([frame], self.hfov_deg, self.focal_px, self.camera_file)[0]
 
 
 @dataclass
@@ -147,8 +151,30 @@ def _loop(loc, src, outs: _Outputs, sources: Sequence, camera: CameraOptions, ke
     return fixes, records, times, slot, interrupted, error
 
 
+def _file_priors(src, srt: Optional[Path], log: Optional[Path],
+                 time_offset_s: Optional[float]) -> list:
+    """Prior sources from telemetry files: the video's SRT (given, or beside it), a log."""
+    from mapdb.flight.video import find_srt
+
+    out = []
+    if isinstance(src, VideoSource):
+        srt = srt if srt is not None else find_srt(src.path)
+        if srt is not None:
+            out.append(prior_sources.srt_priors(srt, src.path))
+        else:
+            logger.info("%s: no SRT beside it (give --srt); no telemetry from the video", src.path)
+    elif srt is not None:
+        raise InputError(f"--srt {srt}: an SRT is the telemetry of a video; the source "
+                         f"{src.name} is not a video file")
+    if log is not None:
+        out.append(prior_sources.log_priors(log, time_offset_s))
+    return out
+
+
 def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], Any] = None,
-        camera: CameraOptions = CameraOptions(), mavlink: Optional[MavlinkOptions] = None,
+        camera: CameraOptions = CameraOptions(), srt: Optional[Path] = None,
+        log: Optional[Path] = None, time_offset_s: Optional[float] = None,
+        mavlink: Optional[MavlinkOptions] = None,
         nmea: Optional[str] = None, ground_amsl_m: Optional[float] = None,
         fixes_path: Optional[Path] = None, geojson: Optional[Path] = None,
         kml: Optional[Path] = None, gpx: Optional[Path] = None, stats_path: Optional[Path] = None,
@@ -158,6 +184,8 @@ def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], 
         device: str = "cpu", overwrite: bool = False) -> RunResult:
     """Localize the frames of `source` as they arrive (see the module docstring).
 
+    `srt` (a video source's DJI SRT; default: the one beside it), `log` (a ULog / DataFlash
+    log; `time_offset_s` added to photo EXIF times gives UTC): telemetry priors.
     `priors`: extra prior sources (callables LiveFrame -> Frame fields), consulted first.
     `ground_amsl_m`: the map surface's height above MSL, for MSL altitudes in GPS_INPUT / GGA.
     `keep_all`: localize every frame (a replay) instead of dropping to the newest.
@@ -177,13 +205,13 @@ def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], 
     extract.set_threads(threads)
     src = open_source(str(source), existing=existing, idle_stop_s=idle_stop_s)
     try:
+        chain = list(priors) + _file_priors(src, srt, log, time_offset_s)
         outs = _Outputs(mavlink, nmea, fixes_path, profile, ground_amsl_m)
     except BaseException:
         src.close()
         raise
     try:
         loc = Localizer(pack, conf, device=device)
-        chain = list(priors)
         if outs.mav is not None and mavlink.priors:
             chain.append(prior_sources.autopilot_priors(outs.mav.telemetry, mavlink.mount,
                                                         mavlink.camera_yaw_deg))

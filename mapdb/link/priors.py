@@ -5,14 +5,15 @@ roll_deg, pitch_deg, prior_lat, ...), {} when it knows nothing for that frame. `
 them in order: a field the frame already has (its own EXIF) is kept, and each source fills only
 what is still unknown. Sources today:
 
+- a DJI SRT beside the video (`srt_priors`): the SRT track at the frame's video time, as
+  `mapdb query` reads a video (`mapdb.flight.video`);
+- a PX4 ULog or ArduPilot DataFlash log (`log_priors`): its track at the frame's time on the
+  log's clock: the frame's own timestamp (a photo's EXIF time) + `time_offset_s`, else its
+  capture time (the companion's UTC clock), through the log's GPS-to-UTC offset;
 - the autopilot over MAVLink (`TelemetryBuffer` + `autopilot_priors`): ATTITUDE and
   GLOBAL_POSITION_INT.relative_alt, nearest in time to the capture, at most `max_age_s` away;
 - fixed options (`--alt`): `constant_priors`.
-
-Telemetry files (a DJI SRT beside the video, a ULog / DataFlash log) plug in the same way once
-the flight readers (`mapdb.flight`) are in: a callable that interpolates the track at
-`LiveFrame.source_time_s` (video) or `capture_s` (a log on the same clock), i.e. what
-`mapdb.flight.video` computes per frame for `mapdb query`.
+Ground truth in a telemetry file (its GPS) is never a prior.
 
 Vehicle vs camera attitude: the autopilot reports the body's aerospace Euler angles. A camera
 on a gimbal (`mount='gimbal'`, the default) is held at nadir, so only the heading passes on
@@ -23,16 +24,20 @@ attitude through `mapdb.camera.from_aerospace` with the down-looking mount turne
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
 from collections import deque
+from pathlib import Path
 from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
 from mapdb import camera
 from mapdb.types import Frame
+
+logger = logging.getLogger(__name__)
 
 PriorFn = Callable[[Any], Mapping[str, Any]]  # LiveFrame -> Frame fields
 MOUNTS = ("gimbal", "fixed")
@@ -118,6 +123,58 @@ def autopilot_priors(buf: TelemetryBuffer, mount: str = "gimbal", camera_yaw_deg
         if alt is not None and alt["relative_alt_m"] > 0:  # height above home ~ above the map
             out["alt_agl_m"] = alt["relative_alt_m"]
         return out
+
+    return prior
+
+
+PRIOR_FIELDS = ("alt_agl_m", "yaw_deg", "roll_deg", "pitch_deg", "focal_px", "timestamp")
+
+
+def _priors_only(values: Mapping[str, Any]) -> dict:
+    return {k: values[k] for k in PRIOR_FIELDS if values.get(k) is not None}
+
+
+def srt_priors(srt: Path, video: Path) -> PriorFn:
+    """A prior source from the DJI SRT of `video`, at each frame's `video_time_s`."""
+    from mapdb.flight import video as videos
+    from mapdb.flight.srt import read_srt
+
+    track, info = read_srt(Path(srt)), videos.probe(Path(video))
+    logger.info("%s", track.summary())
+
+    def prior(lf) -> dict:
+        t = lf.frame.video_time_s
+        return {} if t is None else _priors_only(videos._telemetry(track, t, info))
+
+    return prior
+
+
+def log_priors(path: Path, time_offset_s: Optional[float] = None) -> PriorFn:
+    """A prior source from a ULog or DataFlash log (kind from the file's first bytes)."""
+    from mapdb.errors import FlightError
+    from mapdb.flight import detect_kind
+    from mapdb.flight.sync import _telemetry, unix_seconds
+
+    kind = detect_kind(Path(path))
+    if kind == "ulog":
+        from mapdb.flight.ulog import read_log
+    elif kind == "dataflash":
+        from mapdb.flight.dataflash import read_log
+    else:
+        raise FlightError(f"--log {path}: a {kind}, not a ULog or DataFlash log")
+    log = read_log(Path(path))
+    if log.utc_offset_s is None:
+        raise FlightError(f"--log {path}: no GPS time in the log, so live frames cannot be put "
+                          "on its clock; give a log with a GPS fix")
+    lo, hi = log.track.span
+
+    def prior(lf) -> dict:
+        own = unix_seconds(lf.frame.timestamp)
+        unix = own + (time_offset_s or 0.0) if own is not None else lf.capture_s
+        t = unix - log.utc_offset_s
+        if not lo - 0.5 <= t <= hi + 0.5:
+            return {}
+        return _priors_only(_telemetry(log, t, None))
 
     return prior
 

@@ -26,16 +26,12 @@ from typing import Iterator, Optional
 import numpy as np
 
 from mapdb.errors import FrameError, InputError
+from mapdb.flight.csvlog import VIDEO_TIME_SEP
+from mapdb.flight.exif import IMAGE_EXTS, check_complete, natural_key, photo_frame, read_photo_metadata
 from mapdb.types import Frame
 
 logger = logging.getLogger(__name__)
 
-# Photo metadata readers: mapdb.flightlog today (mapdb.flight.exif after the flight package lands:
-# photo_frame, check_complete, read_photo_metadata, IMAGE_EXTS, natural_key).
-from mapdb.flightlog import IMAGE_EXTS, _natural_key, _photo_frame, check_complete  # noqa: E402
-from mapdb.flightlog import read_photo_metadata  # noqa: E402
-
-VIDEO_TIME_SEP = "#t="  # `flight.MP4#t=12.345`: the frame shown at 12.345 s (as flight CSVs name it)
 SETTLE_S = 0.2  # a file without an end marker (TIFF) unchanged this long is tried
 GIVE_UP_S = 10.0  # a file that stays incomplete this long is passed on (reported unreadable)
 POLL_S = 0.05
@@ -50,7 +46,6 @@ class LiveFrame:
     image: Optional[np.ndarray]  # (H, W, 3) uint8 RGB, None: the localizer reads frame.path
     capture_s: float  # UNIX seconds (see the module docstring)
     seq: int  # arrival number, from 0
-    source_time_s: Optional[float] = None  # position in a video (s), for telemetry tracks
 
 
 class FrameSlot:
@@ -123,7 +118,7 @@ def _folder_frame(path: Path) -> Frame:
     except FrameError as exc:
         return Frame(name=path.name, path=path, status=exc.status, error=str(exc))
     if meta["has_exif"]:
-        return _photo_frame(path, path.name)
+        return photo_frame(path, path.name)
     return Frame(name=path.name, path=path, width=meta["width"], height=meta["height"])
 
 
@@ -211,7 +206,7 @@ class FolderSource(Source):
                     pending[name] = ((-1, -1), now)
                     last_new = now
             ready = sorted((n for n in list(pending) if self._ready(n, pending, now)),
-                           key=_natural_key)
+                           key=natural_key)
             for name in ready:
                 del pending[name]
                 self._seen.add(name)
@@ -293,8 +288,8 @@ class VideoSource(Source):
             t = i / self.fps
             rgb = _rgb(bgr)
             frame = Frame(name=f"{self.path.name}{VIDEO_TIME_SEP}{t:.3f}", path=self.path,
-                          width=rgb.shape[1], height=rgb.shape[0])
-            yield LiveFrame(frame, rgb, time.time(), seq, source_time_s=t)
+                          width=rgb.shape[1], height=rgb.shape[0], video_time_s=round(t, 3))
+            yield LiveFrame(frame, rgb, time.time(), seq)
             seq, i, bgr = seq + 1, i + 1, None
 
     def close(self) -> None:
