@@ -507,34 +507,38 @@ def _pack_background(path: Path, view: tuple):
 
 
 def _tiff_background(path: Path, crs, view: tuple):
-    """(rgb, extent) of a GeoTIFF over `view`, warped to `crs` when the file is in another."""
+    """(rgb, extent) of a GeoTIFF over `view`, warped to `crs` (GDAL reads only what it needs);
+    white outside the raster."""
     import rasterio
-    from rasterio.vrt import WarpedVRT
-    from rasterio.windows import from_bounds
+    from rasterio.enums import Resampling
+    from rasterio.transform import from_origin
+    from rasterio.warp import reproject
 
     x0, x1, y0, y1 = view
-    with rasterio.open(path) as raw:
-        if raw.crs is None:
+    res = max(x1 - x0, y1 - y0) / PLOT_MAX_PX
+    w, h = max(1, int(round((x1 - x0) / res))), max(1, int(round((y1 - y0) / res)))
+    with rasterio.open(path) as src:
+        if src.crs is None:
             logger.warning("%s has no CRS; plotting without imagery", path)
             return None
-        src = raw if raw.crs == crs else WarpedVRT(raw, crs=crs)
-        with src:
-            win = from_bounds(x0, y0, x1, y1, src.transform)
-            scale = max(win.width, win.height) / PLOT_MAX_PX
-            shape = (max(1, int(win.height / max(scale, 1))), max(1, int(win.width / max(scale, 1))))
-            bands = [1, 2, 3] if src.count >= 3 else [1]
-            arr = src.read(bands, window=win, out_shape=(len(bands),) + shape, boundless=True,
-                           masked=True)
-    rgb = np.moveaxis(arr.filled(0).astype(np.float32), 0, -1)
+        bands = [1, 2, 3] if src.count >= 3 else [1]
+        out = np.full((len(bands), h, w), np.nan, np.float32)
+        for k, b in enumerate(bands):
+            reproject(rasterio.band(src, b), out[k], dst_transform=from_origin(x0, y1, res, res),
+                      dst_crs=crs, dst_nodata=np.nan, resampling=Resampling.average)
+        integer8 = src.dtypes[0] == "uint8"
+    rgb = np.moveaxis(out, 0, -1)
     if rgb.shape[-1] == 1:
         rgb = np.repeat(rgb, 3, axis=-1)
-    if arr.dtype != np.uint8:
-        valid = rgb[~np.moveaxis(np.ma.getmaskarray(arr), 0, -1)]
-        lo, hi = np.percentile(valid, (2, 98)) if valid.size else (0, 1)
+    blank = ~np.isfinite(rgb).all(-1)
+    if blank.all():
+        return None
+    if not integer8:  # 16-bit or float imagery: stretch to the 2-98 % range
+        lo, hi = np.percentile(rgb[~blank], (2, 98))
         rgb = (rgb - lo) / max(hi - lo, 1e-9) * 255
-    rgb = np.clip(rgb, 0, 255).astype(np.uint8)
-    rgb[np.moveaxis(np.ma.getmaskarray(arr), 0, -1).all(-1)] = 255  # outside the map: white
-    return rgb, (x0, x1, y0, y1)
+    rgb = np.clip(np.nan_to_num(rgb, nan=255.0), 0, 255).astype(np.uint8)
+    rgb[blank] = 255
+    return rgb, (x0, x0 + w * res, y1 - h * res, y1)
 
 
 def _background(map_path: Path, crs, view: tuple):
