@@ -271,3 +271,37 @@ def test_query_gpx_and_eval_plots_over_the_pack(scene, tmp_path):
     assert small[0].shape == small[1].shape
     assert np.corrcoef(small[0].ravel(), small[1].ravel())[0, 1] > 0.8  # same place, warped
     assert len(ev.plot(m["frames"], tmp_path / "geo", map_path=geo)) == 3
+
+
+def test_sigterm_ends_a_live_run_cleanly(scene, tmp_path):
+    """A service manager's stop (SIGTERM) is the normal end of a live run: exit 0, outputs
+    written, the summary printed."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    pack, _, flight, rows, _ = scene
+    live = tmp_path / "cam"
+    live.mkdir()
+    cmd = [sys.executable, "-m", "mapdb", "run", str(pack), "--source", str(live), "--hfov", "60",
+           "--fixes", str(tmp_path / "f.csv"), "--stats", str(tmp_path / "s.json"),
+           "--threads", "1"]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=env)
+    try:
+        for line in proc.stdout:
+            if " live: " in line:
+                break
+        shutil.copyfile(flight / rows[0]["image"], live / rows[0]["image"])
+        end = time.time() + 120
+        while time.time() < end and len((tmp_path / "f.csv").read_text().splitlines()) < 2:
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGTERM)
+        out = proc.communicate(timeout=60)[0]
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, out
+    assert "frames: 1 arrived, 1 localized" in out and "Traceback" not in out
+    assert json.loads((tmp_path / "s.json").read_text())["summary"]["frames_localized"] == 1

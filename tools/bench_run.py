@@ -105,11 +105,12 @@ def bench(pack: Path, flight: Path, work: Path, rate: float, port: int, threads:
     live = work / f"live_{rate:g}"
     shutil.rmtree(live, ignore_errors=True)
     live.mkdir(parents=True)
-    stats = work / f"stats_{rate:g}.json"
+    stats, fixes = work / f"stats_{rate:g}.json", work / f"fixes_{rate:g}.csv"
     ap = Autopilot(port)
+    load0 = os.getloadavg()[0]
     cmd = [sys.executable, "-m", "mapdb", "run", str(pack), "--source", str(live),
            "--mavlink", f"udpout:127.0.0.1:{port}", "--hfov", "60", "--stop-after-idle", "3",
-           "--stats", str(stats), "--threads", str(threads), "--overwrite"]
+           "--stats", str(stats), "--fixes", str(fixes), "--threads", str(threads), "--overwrite"]
     proc = subprocess.Popen(cmd, env={**os.environ, "PYTHONPATH": str(ROOT)},
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
@@ -142,7 +143,9 @@ def bench(pack: Path, flight: Path, work: Path, rate: float, port: int, threads:
     out = "".join(lines)
     if proc.returncode != 0:
         raise SystemExit(f"mapdb run failed:\n{out}")
-    return measure(json.loads(stats.read_text()), ap.received, truth, rate, out)
+    res = measure(json.loads(stats.read_text()), ap.received, truth, rate, out)
+    res["load_avg"] = (load0, os.getloadavg()[0])  # the machine's 1-min load before / after
+    return res
 
 
 def measure(stats: dict, received: list, truth: dict, rate: float, out: str) -> dict:
@@ -180,7 +183,7 @@ def markdown(results: list[dict], cmd: str) -> str:
              f"Command: `{cmd}` (2-core shared CPU; quote medians).", "",
              "| frames in /s | localized / arrived (dropped) | ok fixes | GPS_INPUT received | "
              "latency median / p95 (mapdb) | receive latency median / p95 | rx - mapdb (ms) | "
-             "sustained rate | error median |", "|---|---|---|---|---|---|---|---|---|"]
+             "sustained rate | error median | load avg |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         s = r["mapdb"]
         lines.append(
@@ -190,7 +193,7 @@ def markdown(results: list[dict], cmd: str) -> str:
             f"{s['latency_ms_p95']:.0f} ms | {r['rx_latency_ms_median']:.0f} / "
             f"{r['rx_latency_ms_p95']:.0f} ms | {r['rx_minus_mapdb_ms_min']:.2f} .. "
             f"{r['rx_minus_mapdb_ms_max']:.2f} | {s['rate_fps']:.2f} frames/s | "
-            f"{r['error_m_median']:.1f} m |")
+            f"{r['error_m_median']:.1f} m | {r['load_avg'][0]:.1f} / {r['load_avg'][1]:.1f} |")
     return "\n".join(lines) + "\n"
 
 
