@@ -416,12 +416,13 @@ def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
                              frame=mavlink_frame, sysid=mavlink_sysid,
                              origin=_latlon_alt(origin_text), mount=mount,
                              camera_yaw_deg=camera_yaw, priors=not no_priors)
-    result = run_live(pack, source, conf=conf,
-                      camera=CameraOptions(hfov, focal_px, camera_file, alt_m), srt=srt,
-                      log=log_path, time_offset_s=time_offset, mavlink=mav, nmea=nmea, ground_amsl_m=ground_amsl, fixes_path=fixes,
-                      geojson=geojson, kml=kml, gpx=gpx, stats_path=stats_path, profile=profile,
-                      keep_all=keep_all, existing=existing, idle_stop_s=idle_stop_s,
-                      max_frames=max_frames, threads=threads, device=device, overwrite=overwrite)
+    result = run_live(
+        pack, source, conf=conf, camera=CameraOptions(hfov, focal_px, camera_file, alt_m),
+        srt=srt, log=log_path, time_offset_s=time_offset, mavlink=mav, nmea=nmea,
+        ground_amsl_m=ground_amsl, fixes_path=fixes, geojson=geojson, kml=kml, gpx=gpx,
+        stats_path=stats_path, profile=profile, keep_all=keep_all, existing=existing,
+        idle_stop_s=idle_stop_s, max_frames=max_frames, threads=threads, device=device,
+        overwrite=overwrite)
     click.echo(format_summary(result.summary))
 
 

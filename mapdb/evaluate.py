@@ -581,8 +581,8 @@ def _track_plot(per_frame: list[dict], err: np.ndarray, map_path: Optional[Path]
     ox, oy = round(view[0] / 10) * 10, round(view[2] / 10) * 10  # axes: metres from here
     bg = _background(Path(map_path), crs, view) if map_path else None
     if bg is not None:
-        rgb, (l, r, b, t) = bg
-        ax.imshow(rgb, extent=(l - ox, r - ox, b - oy, t - oy), origin="upper",
+        rgb, (left, right, bottom, top) = bg
+        ax.imshow(rgb, extent=(left - ox, right - ox, bottom - oy, top - oy), origin="upper",
                   interpolation="bilinear")
     ax.plot(gx - ox, gy - oy, "-", color="white", lw=3.5, alpha=0.8)
     ax.plot(gx - ox, gy - oy, "-", color=COLOURS["truth"], lw=1.6, label="true track")

@@ -109,7 +109,8 @@ def bench(pack: Path, flight: Path, work: Path, rate: float, port: int, threads:
     ap = Autopilot(port)
     load0 = os.getloadavg()[0]
     cmd = [sys.executable, "-m", "mapdb", "run", str(pack), "--source", str(live),
-           "--mavlink", f"udpout:127.0.0.1:{port}", "--hfov", "60", "--stop-after-idle", "3",
+           "--mavlink", f"udpout:127.0.0.1:{port}", "--hfov", "60",
+           "--stop-after-idle", f"{max(3.0, 2.0 / rate + 1.0):g}",
            "--stats", str(stats), "--fixes", str(fixes), "--threads", str(threads), "--overwrite"]
     proc = subprocess.Popen(cmd, env={**os.environ, "PYTHONPATH": str(ROOT)},
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -184,16 +185,21 @@ def markdown(results: list[dict], cmd: str) -> str:
              "| frames in /s | localized / arrived (dropped) | ok fixes | GPS_INPUT received | "
              "latency median / p95 (mapdb) | receive latency median / p95 | rx - mapdb (ms) | "
              "sustained rate | error median | load avg |", "|---|---|---|---|---|---|---|---|---|---|"]
+
+    def f(v, fmt=".0f"):
+        return "-" if v is None else format(v, fmt)
+
     for r in results:
         s = r["mapdb"]
         lines.append(
             f"| {r['rate_in']:g} | {s['frames_localized']} / {s['frames_arrived']} "
             f"({s['frames_dropped']}) | {r['ok_fixes']} | {r['gps_input_received']} "
-            f"({len(r['missing'])} missing) | {s['latency_ms_median']:.0f} / "
-            f"{s['latency_ms_p95']:.0f} ms | {r['rx_latency_ms_median']:.0f} / "
-            f"{r['rx_latency_ms_p95']:.0f} ms | {r['rx_minus_mapdb_ms_min']:.2f} .. "
-            f"{r['rx_minus_mapdb_ms_max']:.2f} | {s['rate_fps']:.2f} frames/s | "
-            f"{r['error_m_median']:.1f} m | {r['load_avg'][0]:.1f} / {r['load_avg'][1]:.1f} |")
+            f"({len(r['missing'])} missing) | {f(s['latency_ms_median'])} / "
+            f"{f(s['latency_ms_p95'])} ms | {f(r['rx_latency_ms_median'])} / "
+            f"{f(r['rx_latency_ms_p95'])} ms | {f(r['rx_minus_mapdb_ms_min'], '.2f')} .. "
+            f"{f(r['rx_minus_mapdb_ms_max'], '.2f')} | {f(s['rate_fps'], '.2f')} frames/s | "
+            f"{f(r['error_m_median'], '.1f')} m | {r['load_avg'][0]:.1f} / "
+            f"{r['load_avg'][1]:.1f} |")
     return "\n".join(lines) + "\n"
 
 

@@ -130,7 +130,7 @@ def vehicle_attitude(fix: Fix, opts: MavlinkOptions) -> Optional[tuple[float, fl
 
 def gps_input_fields(fix: Fix, capture_s: float, opts: MavlinkOptions) -> dict:
     """Every GPS_INPUT field (the names of the message) for an ok fix."""
-    from pymavlink.dialects.v20 import common as m
+    m = mavutil().mavlink
 
     week, week_ms = gps_time(capture_s)
     acc = horizontal_accuracy(fix, opts.unknown_accuracy_m)
@@ -220,7 +220,7 @@ def local_pose(fix: Fix, height_m: float, origin: tuple, opts: MavlinkOptions,
 
 def odometry_fields(fix: Fix, capture_s: float, pose: LocalPose, opts: MavlinkOptions) -> dict:
     """Every ODOMETRY field for an ok fix in the local frame."""
-    from pymavlink.dialects.v20 import common as m
+    m = mavutil().mavlink
 
     nan = float("nan")
     q = quaternion(pose.roll_deg, pose.pitch_deg, pose.yaw_deg) if pose.yaw_known else \
