@@ -3,13 +3,14 @@
 A simulated flight's frames are written one by one into a fresh folder at `--rate` frames/s (as
 a camera would), `mapdb run --source FOLDER --mavlink udpout:127.0.0.1:PORT` runs as a separate
 process, and this script plays the autopilot on 127.0.0.1:PORT: it sends HEARTBEAT, ATTITUDE
-and GLOBAL_POSITION_INT (the flight's true heading and height: the frames' priors) and
-GPS_RAW_INT (the true position, for mapdb's comparison), and decodes every GPS_INPUT that
-comes back. Reported: every fix mapdb made arrived decoded (matched by time_usec = capture
-time); mapdb's own capture -> output latency (median, p95) and the receive latency seen here;
-the sustained rate; the error of the received positions against the truth.
+(the body attitude of a camera fixed looking down, `--mount fixed`, that has the flight's true
+camera attitude) and GLOBAL_POSITION_INT (the true height): the frames' priors; GPS_RAW_INT
+(the true position, for mapdb's comparison); and it decodes every GPS_INPUT that comes back.
+Reported: every fix mapdb made arrived decoded (matched by time_usec = capture time); mapdb's
+own capture -> output latency (median, p95) and the receive latency seen here; the sustained
+rate; the error of the received positions against the truth; the machine's load.
 
-    python tools/bench_run.py                      # the `mapdb demo` flight, 2 and 10 frames/s
+    python tools/bench_run.py                      # the `mapdb demo` flight, 0.2 and 2 frames/s
     python tools/bench_run.py --rate 1 --work /tmp/b --markdown benchmarks/run_latency.md
 
 Quote medians: the machine may be shared.
@@ -33,6 +34,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+
+from mapdb.link.priors import body_attitude  # noqa: E402
 
 
 def demo_inputs(work: Path) -> tuple[Path, Path]:
@@ -73,8 +77,9 @@ class Autopilot:
                          self.mu.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4)
         if not t:
             return
-        yaw = math.radians((t["yaw_deg"] + 180.0) % 360.0 - 180.0)
-        m.attitude_send(boot_ms, 0.0, 0.0, yaw, 0.0, 0.0, 0.0)
+        roll, pitch, yaw = (math.radians((v + 180.0) % 360.0 - 180.0) for v in
+                            body_attitude(t["yaw_deg"], t["roll_deg"], t["pitch_deg"]))
+        m.attitude_send(boot_ms, roll, pitch, yaw, 0.0, 0.0, 0.0)
         m.global_position_int_send(boot_ms, int(t["lat"] * 1e7), int(t["lon"] * 1e7),
                                    int((300 + t["alt_agl_m"]) * 1000), int(t["alt_agl_m"] * 1000),
                                    0, 0, 0, int(t["yaw_deg"] * 100) % 36000)
@@ -100,8 +105,8 @@ class Autopilot:
 def bench(pack: Path, flight: Path, work: Path, rate: float, port: int, threads: int) -> dict:
     """One run at `rate` frames/s; the measured numbers."""
     rows = list(csv.DictReader(open(flight / "flight.csv", newline="")))
-    truth = {r["image"]: {k: float(r[k]) for k in ("lat", "lon", "alt_agl_m", "yaw_deg")}
-             for r in rows}
+    truth = {r["image"]: {k: float(r[k]) for k in ("lat", "lon", "alt_agl_m", "yaw_deg", "roll_deg",
+                                                    "pitch_deg")} for r in rows}
     live = work / f"live_{rate:g}"
     shutil.rmtree(live, ignore_errors=True)
     live.mkdir(parents=True)
@@ -109,7 +114,7 @@ def bench(pack: Path, flight: Path, work: Path, rate: float, port: int, threads:
     ap = Autopilot(port)
     load0 = os.getloadavg()[0]
     cmd = [sys.executable, "-m", "mapdb", "run", str(pack), "--source", str(live),
-           "--mavlink", f"udpout:127.0.0.1:{port}", "--hfov", "60",
+           "--mavlink", f"udpout:127.0.0.1:{port}", "--mount", "fixed", "--hfov", "60",
            "--stop-after-idle", f"{max(3.0, 2.0 / rate + 1.0):g}",
            "--stats", str(stats), "--fixes", str(fixes), "--threads", str(threads), "--overwrite"]
     proc = subprocess.Popen(cmd, env={**os.environ, "PYTHONPATH": str(ROOT)},
@@ -209,14 +214,14 @@ def main() -> None:
     ap.add_argument("--flight", type=Path, default=None, help="folder holding flight.csv + frames")
     ap.add_argument("--work", type=Path, default=Path("bench_run_out"))
     ap.add_argument("--rate", type=float, action="append", default=None,
-                    help="frames/s written (repeatable; default 2 and 10)")
+                    help="frames/s written (repeatable; default 0.2 and 2)")
     ap.add_argument("--port", type=int, default=14561)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--markdown", type=Path, default=None)
     a = ap.parse_args()
     a.work.mkdir(parents=True, exist_ok=True)
     pack, flight = (a.pack, a.flight) if a.pack and a.flight else demo_inputs(a.work)
-    results = [bench(pack, flight, a.work, r, a.port, a.threads) for r in (a.rate or [2.0, 10.0])]
+    results = [bench(pack, flight, a.work, r, a.port, a.threads) for r in (a.rate or [0.2, 2.0])]
     for r in results:
         print(json.dumps({k: v for k, v in r.items() if k != "summary_text"}, indent=1))
     if a.markdown:
