@@ -647,6 +647,8 @@ def _time_plot(per_frame: list[dict], err: np.ndarray, plt):
     ts = [p.get("t_s") for p in per_frame]
     timed = n > 0 and all(t is not None for t in ts)
     x = np.array(ts, float) - min(ts) if timed else np.arange(n, dtype=float)
+    order = np.argsort(x, kind="stable")  # frames missing from the fixes come last otherwise
+    x, err, fixed = x[order], err[order], fixed[order]
     if n:
         ax.plot(x[fixed], err[fixed], ".-", lw=0.8, ms=6, color=COLOURS["truth"],
                 label="error of the fix")
