@@ -265,6 +265,12 @@ def flight_cmd(flight_path, out, kind, srt, images, fps_text, hfov, focal_px, ca
 @click.option("--resume", is_flag=True, help="Keep the rows already in the -o fixes.csv and "
               "localize only the frames after them.")
 @click.option("--profile", is_flag=True, help="Per-stage milliseconds in fixes.csv and a summary.")
+@click.option("--independent", is_flag=True, help="Localize every frame alone (the paper's "
+              "mode): no track filter, no search prior, no gating.")
+@click.option("--prior", "prior_text", default=None, metavar="LAT,LON,RADIUS_M",
+              help="Where the flight starts: the first frames are searched within RADIUS_M.")
+@click.option("--track", "track_path", type=click.Path(path_type=Path), default=None,
+              help="Also write the filtered track (CSV, position and covariance per frame).")
 @flight_options
 @threads_opt
 @device_opt
@@ -272,8 +278,9 @@ def flight_cmd(flight_path, out, kind, srt, images, fps_text, hfov, focal_px, ca
 @clean_errors(interrupted="every fix made so far is in the -o fixes.csv; run the same command "
               "with --resume to continue")
 def query(pack, flight, fixes, geojson, kml, top_k, gsd, min_inliers, rotations, sweep, coarse,
-          head, weights, conf_text, resume, profile, kind, srt, images, fps_text, hfov, focal_px,
-          camera_file, time_offset, threads, device, overwrite):
+          head, weights, conf_text, resume, profile, independent, prior_text, track_path, kind, srt,
+          images, fps_text, hfov, focal_px, camera_file, time_offset, threads, device,
+          overwrite):
     """Localize every frame of FLIGHT (photos, a flight CSV, a video + SRT, a ULog or
     DataFlash log + --images) against PACK.
 
@@ -287,14 +294,18 @@ def query(pack, flight, fixes, geojson, kml, top_k, gsd, min_inliers, rotations,
     """
     from mapdb.query import QueryConf, format_summary
     from mapdb.query import query as run_query
+    from mapdb.query.track import StartPrior
 
     options = {k: v for k, v in dict(top_k=top_k, gsd=gsd, min_inliers=min_inliers,
                                       rotations=rotations, sweep=sweep, coarse=coarse, head=head,
                                       weights=weights).items() if v is not None}
+    if independent:
+        options["independent"] = True
     conf = QueryConf.from_dict({**_conf_option(conf_text), **options})
+    prior = StartPrior.parse(prior_text) if prior_text else None
     result = run_query(pack, flight, fixes, geojson=geojson, kml=kml, conf=conf, profile=profile,
                        threads=threads, device=device, overwrite=overwrite, resume=resume,
-                       flight_options=_flight_kwargs(kind, srt, images, fps_text, hfov, focal_px,
+                       prior=prior, track=track_path, flight_options=_flight_kwargs(kind, srt, images, fps_text, hfov, focal_px,
                                                      camera_file, time_offset))
     click.echo(format_summary(result, profile=profile))
 

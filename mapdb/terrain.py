@@ -9,6 +9,7 @@ DEM's nodata and NaN are unknown heights (NaN), never zero.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +20,8 @@ from affine import Affine
 
 from mapdb.errors import GeorefError, InputError, RasterReadError
 from mapdb.types import TileSpec
+
+logger = logging.getLogger(__name__)
 
 GRID = 17  # height samples per tile side (every 32 px of a 512 px tile)
 MAX_ABS_HEIGHT_M = 12000.0  # beyond this a "height" is a unit or nodata mistake
@@ -137,29 +140,45 @@ class Terrain:
 
         col, row = ~self.transform @ (np.asarray(x, np.float64), np.asarray(y, np.float64))
         shape = np.shape(col)
-        mx = (np.ravel(col) - 0.5).astype(np.float32).reshape(-1, 1)
-        my = (np.ravel(row) - 0.5).astype(np.float32).reshape(-1, 1)
+        n = int(np.size(col))
+        width = 1024  # OpenCV maps must stay below 32767 rows and columns
+        pad = (-n) % width
+        mx = np.pad(np.ravel(col) - 0.5, (0, pad)).astype(np.float32).reshape(-1, width)
+        my = np.pad(np.ravel(row) - 0.5, (0, pad)).astype(np.float32).reshape(-1, width)
         out = cv2.remap(self.heights, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                         borderValue=float("nan"))
-        return out.reshape(shape).astype(np.float64)
+        return out.ravel()[:n].reshape(shape).astype(np.float64)
 
 
-def check_covers(dem: Dem, crs, specs: list[TileSpec], min_fraction: float = 0.99) -> None:
-    """Refuse a DEM that does not cover the pack: the tile centres must have heights."""
+def check_covers(dem: Dem, crs, specs: list[TileSpec], min_fraction: float = 0.99) -> float:
+    """Refuse a DEM whose extent does not hold the pack's tile centres; returns the fraction of
+    them with a known height (holes inside the DEM are unknown heights, logged, not refused)."""
+    import rasterio
+
+    from mapdb.geo import transform_xy
+
     if not specs:
-        return
+        return 1.0
     step = max(1, len(specs) // 4000)  # a sample of the tile centres is enough to tell
     sample = specs[::step]
     xs = np.array([s.center[0] for s in sample])
     ys = np.array([s.center[1] for s in sample])
-    left, right = xs.min(), xs.max()
-    bottom, top = ys.min(), ys.max()
+    with rasterio.open(dem.path) as src:
+        dx, dy = transform_xy(xs, ys, crs, src.crs)
+        cols, rows = ~src.transform @ (dx, dy)
+        inside = (cols >= 0) & (rows >= 0) & (cols <= src.width) & (rows <= src.height)
+    if inside.mean() < min_fraction:
+        raise GeorefError(f"--dem {dem.path} covers only {inside.mean():.0%} of the pack's "
+                          "tiles; give a DEM covering the whole input area, or build without "
+                          "--dem")
+    left, right, bottom, top = xs.min(), xs.max(), ys.min(), ys.max()
     res = max(sample[0].gsd * sample[0].size / 4, (max(right - left, top - bottom) + 1) / 2048)
     terr = Terrain.from_dem(dem, crs, (left - res, bottom - res, right + res, top + res), res)
-    have = np.isfinite(terr.height(xs, ys))
-    if have.mean() < min_fraction:
-        raise GeorefError(f"--dem {dem.path} covers only {have.mean():.0%} of the pack's tiles; "
-                          "give a DEM covering the whole input area, or build without --dem")
+    known = float(np.isfinite(terr.height(xs, ys)).mean())
+    if known < 1.0:
+        logger.warning("--dem %s: %.0f%% of the tile centres have no height (nodata); those "
+                       "parts of the map are treated as a plane", dem.path, 100 * (1 - known))
+    return known
 
 
 def unknown_to_plane(heights: Optional[np.ndarray]) -> Optional[np.ndarray]:

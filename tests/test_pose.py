@@ -69,7 +69,7 @@ def test_homography_decomposition_agrees_on_a_plane(tilt):
     gx, gy = frame.to_grid(c[:2])
     for q in (h, p):
         assert math.hypot(q.x - gx, q.y - gy) < 1.5 and q.height_m == pytest.approx(200, rel=0.01)
-    assert p.rms_px <= h.rms_px + 1e-6  # LM minimises what the decomposition does not
+    assert p.rms_px <= h.rms_px * 1.01  # (robust) LM: no worse than the decomposition
 
 
 def test_distortion_is_modelled():

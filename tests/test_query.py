@@ -506,3 +506,81 @@ def test_outputs_clashing_with_inputs_or_each_other_are_refused(scene, tmp_path,
     assert "same file" in line or "is an input" in line, line
     assert all(p.read_bytes() == b for p, b in before.items())
     assert not any(v.exists() for k, v in args.items() if v not in before)
+
+
+# -- flight continuity ---------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def line(scene, tmp_path_factory):
+    """A straight 6-frame flight over the scene's map; frame 4 shows another place (its image
+    swapped with a frame of the random flight): a wrong fix the track must catch."""
+    pack, flight, _ = scene
+    d = tmp_path_factory.mktemp("line")
+    csv_path = simulate(flight.parent.parent / "later.tif", d / "flight", pattern="straight",
+                        n_frames=6, length_m=60.0, alt_m=100.0, hfov_deg=60.0, size=(320, 240),
+                        tilt_deg=0.5, seed=4)
+    rows = read_rows(csv_path)
+    other = simulate(flight.parent.parent / "later.tif", d / "other", pattern="random",
+                     n_frames=8, alt_m=100.0, hfov_deg=60.0, size=(320, 240), tilt_deg=0.5,
+                     seed=9)
+    far = max(read_rows(other), key=lambda t: error_m(rows[4], t))
+    assert error_m(rows[4], far) > 100
+    shutil.copy(other.parent / far["image"], csv_path.parent / rows[4]["image"])
+    logged = [dict(r) for r in rows]  # the log says what the swapped image's camera did
+    logged[4].update({k: far[k] for k in ("yaw_deg", "roll_deg", "pitch_deg")})
+    write_rows(csv_path, logged)
+    return pack, csv_path, rows
+
+
+def test_a_fix_that_contradicts_the_track_is_inconsistent(line, tmp_path):
+    pack, flight, rows = line
+    conf = {"track_reset_inliers": 100000}  # whatever its inliers, the jump is not believed
+    res = query(pack, flight, tmp_path / "fixes.csv", conf=conf, track=tmp_path / "track.csv",
+                threads=1, progress=False)
+    out = read_rows(res.fixes_path)
+    assert [r["status"] for r in out[:4]] == ["ok"] * 4
+    bad = out[4]
+    assert bad["status"] == "inconsistent" and bad["lat"] != ""  # position kept for inspection
+    assert error_m(bad, rows[4]) > 50 and "track's prediction" in res.fixes[4].message
+    assert out[5]["status"] == "ok" and error_m(out[5], rows[5]) < MAX_ERR_M
+    track = read_rows(tmp_path / "track.csv")
+    assert [t["image"] for t in track] == [r["image"] for r in rows]
+    assert track[0]["state"] == "tentative" and all(t["state"] == "locked" for t in track[1:])
+    assert all(float(t["sigma_e_m"]) > 0 for t in track[1:])
+    # the paper's mode localizes every frame alone: the swapped frame is a fix elsewhere
+    ind = query(pack, flight, tmp_path / "ind.csv", conf={**conf, "independent": True},
+                threads=1, progress=False)
+    assert read_rows(ind.fixes_path)[4]["status"] == "ok"
+
+
+def test_start_prior_outside_the_pack_or_without_radius(scene, tmp_path):
+    pack, flight, _ = scene
+    for prior, words in (("0,0,500", "outside the pack"), ("45.1,15.2,0", "positive"),
+                         ("45.1", "LAT,LON,RADIUS_M")):
+        line = one_error_line(run("-q", "query", pack, flight, "-o", tmp_path / "f.csv",
+                                  "--prior", prior))
+        assert words in line, line
+    assert not (tmp_path / "f.csv").exists()
+
+
+def test_a_start_prior_over_the_flight_still_localizes(scene, tmp_path):
+    pack, flight, truth = scene
+    p = truth[0]
+    res = run("-q", "query", pack, flight, "-o", tmp_path / "f.csv", "--threads", 1,
+              "--prior", f"{p['lat']},{p['lon']},150")
+    assert res.exit_code == 0, res.output
+    _check_localized(read_rows(tmp_path / "f.csv"), truth, min_ok=N_FRAMES - 1)
+
+
+def test_frames_out_of_time_order_are_localized_in_time_order(line, tmp_path, caplog):
+    import logging
+
+    pack, flight, rows = line
+    shuffled = write_rows(tmp_path / "shuffled.csv", [rows[2], rows[0], rows[1]])
+    for r in ("frame_00000.jpg", "frame_00001.jpg", "frame_00002.jpg"):
+        shutil.copy(flight.parent / r, tmp_path / r)
+    with caplog.at_level(logging.WARNING, logger="mapdb"):
+        res = query(pack, shuffled, tmp_path / "fixes.csv", threads=1, progress=False)
+    assert [f.image for f in res.fixes] == [r["image"] for r in rows[:3]]
+    assert "not in time order" in caplog.text

@@ -25,10 +25,11 @@ from typing import Any, Mapping, Optional, Union
 
 import numpy as np
 
-from mapdb.errors import FrameError, MapdbError, PackError
+from mapdb.errors import FrameError, InputError, MapdbError, PackError
 from mapdb.query.conf import QueryConf
 from mapdb.query.hypotheses import ScalePlan, YawHypothesis, YawMemory
 from mapdb.query.output import FIX_COLUMNS, STAGES, FixWriter, format_summary, write_fixes
+from mapdb.query.track import Flight, SearchPrior, StartPrior, Track
 from mapdb.query.verify import Candidate, Policy
 from mapdb.types import Fix, Frame, Position, Status
 
@@ -100,18 +101,65 @@ class Localizer:
         self.tiles = TileCache(self.pack, c.tile_cache, c.dense_cache)
         self.retriever = Retriever(self.pack, backbone, self.tiles, c, device)
         self.policy = Policy(c)
-        self.yaw = YawMemory()
+        self.flight = Flight(Track(c.track_accel, c.max_speed_mps, c.max_gap_s, c.track_misses,
+                                   c.gate_p), c.frame_interval_s)
+        # the retrieval-only ablation's "fixes" are tile centres: nothing a track can follow
+        self.tracking = not (c.independent or c.retrieval_only)
+        b = self.pack.bounds()
+        self._centres = np.column_stack([(b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2])
         logger.debug("query conf\n%s", pformat(c.to_dict()))
 
+    @property
+    def yaw(self) -> YawMemory:
+        """How this flight's logged yaw relates to the truth (learned from its fixes)."""
+        return self.flight.yaw
+
+    def set_start(self, prior: Optional[StartPrior]) -> None:
+        """Search the flight's first frames within `prior` (until the track locks); refused when
+        the prior lies wholly outside the pack."""
+        from mapdb import geo
+
+        if prior is None:
+            self.flight.start = None
+            return
+        x, y = (float(v[0]) for v in geo.from_lonlat([prior.lon], [prior.lat], self.pack.crs))
+        d = np.hypot(self._centres[:, 0] - x, self._centres[:, 1] - y)
+        reach = self.tile_px * max(self.levels) / np.sqrt(2)
+        if not np.any(d <= prior.radius_m + reach):
+            raise InputError(f"--prior {prior.lat},{prior.lon},{prior.radius_m:g}: lies outside "
+                             f"the pack {self.pack.path} (nearest tile {d.min():.0f} m away); "
+                             "check the coordinates (LAT,LON order) or the pack")
+        self.flight.start = SearchPrior(np.array([x, y]), prior.radius_m, "start")
+
     def new_flight(self) -> None:
-        """Forget what the previous frames taught: the next frame starts a flight. The pack's
-        caches stay."""
-        self.yaw = YawMemory()
+        """Forget what the previous frames taught (track, yaw offset): the next frame starts a
+        flight. The pack's caches stay."""
+        self.flight.reset()
 
     def observe(self, frame: Frame, fix: Fix) -> None:
-        """Learn from a fix of this flight (made now, or read back when a query resumes)."""
+        """Learn from a fix of this flight (made now, or read back when a query resumes): the
+        yaw offset, and the track (an accepted fix updates it, anything else is a miss)."""
+        fl = self.flight
+        t = fl.time_of(frame.timestamp)
         if fix.ok:
-            self.yaw.learn(frame.yaw_deg, fix.yaw_deg)
+            fl.yaw.learn(frame.yaw_deg, fix.yaw_deg)
+            fl.heading = fix.yaw_deg
+            if self.tracking and fix.x is not None:
+                fl.track.offer(t, (fix.x, fix.y), self._fix_cov(frame, fix))
+            fl.fixes += 1
+        elif frame.status is None:
+            fl.track.miss()
+        fl.t_last = t
+
+    def _fix_cov(self, frame: Frame, fix: Fix) -> np.ndarray:
+        """A fix's position covariance for the track (m^2), with the floor of what it does not
+        model; an image-centre fix (no pose) is the camera's position only within the tilt."""
+        floor = self.conf.fix_floor_m ** 2 * np.eye(2)
+        if fix.sigma_e_m is not None and fix.sigma_n_m is not None:
+            return np.array([[fix.sigma_e_m ** 2, fix.cov_en_m2 or 0.0],
+                             [fix.cov_en_m2 or 0.0, fix.sigma_n_m ** 2]]) + floor
+        alt = fix.alt_m or frame.alt_agl_m or 100.0
+        return floor + (alt * np.tan(np.radians(3.0))) ** 2 * np.eye(2)
 
     def _check_models(self, info: dict) -> None:
         want = self.pack.manifest["models"]["backbone"]
@@ -161,21 +209,91 @@ class Localizer:
             plans = hypotheses.scale_plans(frame, c, self.levels, self.tile_px, full_w)
         decoded = image.shape[1] / full_w  # the decode may have shrunk the image
         shot = self._shot(frame, image)
-        verified: list[Candidate] = []
-        for plan in plans:
-            for hyp in hypotheses.yaw_plan(frame.yaw_deg, c, self.yaw):
-                verified += self._try(shot, plan.frame_gsd / decoded, plan, hyp, timer)
-                if self.policy.settled(self.policy.best(verified)):
-                    break
-            if self.policy.settled(self.policy.best(verified)):
-                break
-        d = self.policy.decide(verified)
+        t = self.flight.time_of(frame.timestamp)
+        pred = self.flight.prediction(t) if self.tracking else None
+        prior = self._search_prior(frame, pred)
+        d = None
+        if prior is not None:  # the track (or a log) says where: look there first
+            near = self._tiles_near(prior, frame)
+            yaw = self.flight.heading if pred is not None and frame.yaw_deg is None else None
+            d = self._search(shot, plans, decoded, timer, near, yaw)
+            if d.status is not Status.OK:
+                logger.debug("%s: nothing verified near the %s prior (%s); global search",
+                             frame.name, prior.source, d.status)
+        if d is None or d.status is not Status.OK:
+            d = self._search(shot, plans, decoded, timer)
         if d.status is not Status.OK:
             top = d.best
             return Fix(frame.name, d.status, inliers=0 if top is None else top.inliers,
                        score=0.0 if top is None else round(top.score, 3),
                        tile=-1 if top is None else top.tile, message=d.message)
-        return self._fix(shot, d.best, timer)
+        fix = self._fix(shot, d.best, timer)
+        return self._gate(frame, fix, pred)
+
+    def _search(self, shot: Shot, plans: list[ScalePlan], decoded: float, timer: Timer,
+                near: Optional[np.ndarray] = None, yaw: Optional[float] = None):
+        """Every scale and yaw hypothesis until one is verified well enough; the decision.
+        With `near` only those tiles are candidates; with `yaw` (the track's heading of a frame
+        that logs none) only that hypothesis is tried."""
+        from mapdb.query import hypotheses
+
+        c = self.conf
+        verified: list[Candidate] = []
+        for plan in plans:
+            hyps = [YawHypothesis(yaw, False, c.top_k, 1.0)] if yaw is not None else \
+                hypotheses.yaw_plan(shot.frame.yaw_deg, c, self.yaw)
+            for hyp in hyps:
+                verified += self._try(shot, plan.frame_gsd / decoded, plan, hyp, timer, near)
+                if self.policy.settled(self.policy.best(verified)):
+                    break
+            if self.policy.settled(self.policy.best(verified)):
+                break
+        return self.policy.decide(verified)
+
+    def _search_prior(self, frame: Frame, pred) -> Optional[SearchPrior]:
+        """Where this frame must be: the locked track, else the frame's own prior (prior_lat /
+        prior_lon / prior_sigma_m), else the flight's start prior until the first fix."""
+        from mapdb import geo
+
+        if not self.tracking:
+            return None
+        if pred is not None:
+            return SearchPrior(pred.xy, pred.radius(3.0), "track")
+        if frame.prior_lat is not None and frame.prior_lon is not None:
+            x, y = (float(v[0]) for v in geo.from_lonlat([frame.prior_lon], [frame.prior_lat],
+                                                         self.pack.crs))
+            sigma = frame.prior_sigma_m or 50.0
+            return SearchPrior(np.array([x, y]), 3.0 * sigma, "frame")
+        if self.flight.start is not None and self.flight.fixes == 0:
+            return self.flight.start
+        return None
+
+    def _tiles_near(self, prior: SearchPrior, frame: Frame) -> np.ndarray:
+        """Tiles whose centre lies within the prior's radius plus what separates the camera's
+        position from the frame centre (height x tan(search_tilt)) and a tile's half diagonal."""
+        alt = frame.alt_agl_m or 0.0
+        reach = (prior.radius + alt * np.tan(np.radians(self.conf.search_tilt_deg))
+                 + self.tile_px * self.pack.gsd_col() / np.sqrt(2))
+        d = np.hypot(self._centres[:, 0] - prior.xy[0], self._centres[:, 1] - prior.xy[1])
+        return np.flatnonzero(d <= reach)
+
+    def _gate(self, frame: Frame, fix: Fix, pred) -> Fix:
+        """A fix outside the locked track's gate is 'inconsistent' (its position kept for
+        inspection) unless verified far better than any track would be, which restarts it."""
+        if pred is None or not fix.ok or fix.x is None:
+            return fix
+        d2 = self.flight.track.distance2(pred, (fix.x, fix.y), self._fix_cov(frame, fix))
+        status = self.policy.gate(d2, fix.inliers)
+        if status is Status.OK and d2 > self.policy.gate_d2:
+            logger.info("%s: %d inliers override the track (%.0f sigma off); it restarts here",
+                        frame.name, fix.inliers, np.sqrt(d2))
+            self.flight.track.reset()
+        if status is not Status.OK:
+            fix.status = status
+            fix.message = (f"{np.hypot(fix.x - pred.xy[0], fix.y - pred.xy[1]):.0f} m from the "
+                           f"track's prediction ({np.sqrt(d2):.1f} sigma) with {fix.inliers} "
+                           "inliers")
+        return fix
 
     def _above_terrain(self, frame: Frame) -> Frame:
         """A frame logging only its height in the terrain's datum (alt_amsl_m): its height above
@@ -212,7 +330,7 @@ class Localizer:
         return flight.load_image(frame, max_side=max_side)
 
     def _try(self, shot: Shot, image_gsd: float, plan: ScalePlan, hyp: YawHypothesis,
-             timer: Timer) -> list[Candidate]:
+             timer: Timer, near: Optional[np.ndarray] = None) -> list[Candidate]:
         """Prepare the frame under one hypothesis, retrieve and verify its candidates; returns
         those that passed the geometric checks."""
         from mapdb import prepare
@@ -225,7 +343,7 @@ class Localizer:
                                    shot.rectify)
         with timer("retrieve"):
             q = self.retriever.describe(prep)
-            cands = self.retriever.search(q, prep.level, hyp.top_k)
+            cands = self.retriever.search(q, prep.level, hyp.top_k, near)
         with timer("rerank"):
             cands = self.retriever.rerank(q, cands)[:hyp.top_k]
         if not cands:
@@ -261,6 +379,8 @@ class Localizer:
                                         f, self.tile_px, plan.scale_range)
             if m is not None:
                 out.append(self._verified(cand, m, prep_f, hyp, plan))
+                if near is not None and m.inliers >= c.accept_inliers:
+                    break  # near a prediction, the first well-verified tile is the answer
         return out
 
     def _region_b(self, q, prep, cand: Candidate, verified: list[Candidate]):
@@ -395,26 +515,34 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
           kml: Optional[Path] = None, conf: ConfLike = None, profile: bool = False,
           threads: Optional[int] = None, device: str = "cpu", overwrite: bool = False,
           resume: bool = False, progress: bool = True,
-          flight_options: Optional[Mapping[str, Any]] = None) -> QueryResult:
-    """Localize every frame of `flight` against `pack`; fixes.csv is written as the flight goes
-    (`resume`: keep its rows and continue after them); GeoJSON / KML at the end.
+          flight_options: Optional[Mapping[str, Any]] = None,
+          prior: Optional[StartPrior] = None, track: Optional[Path] = None) -> QueryResult:
+    """Localize every frame of `flight` against `pack`, in time order; fixes.csv is written as
+    the flight goes (`resume`: keep its rows and continue after them), the filtered `track`
+    (CSV, with covariance) too; GeoJSON / KML at the end. `prior`: where the flight starts.
     `flight_options`: keyword arguments of `mapdb.flight.read_flight` (kind, srt, images, fps,
     camera, hfov, focal_px, time_offset)."""
     from mapdb import extract
     from mapdb import flight as flights
     from mapdb.outputs import check_outputs
-    from mapdb.query.output import write_tracks
+    from mapdb.query.output import TrackWriter, write_tracks
+    from mapdb.query.track import time_order
 
     conf = QueryConf.coerce(conf)  # a bad setting fails here, before any work
     fixes_path = Path(fixes_path)
-    check_outputs({"-o": fixes_path, "--geojson": geojson, "--kml": kml}, [Path(pack), Path(flight)],
-                  overwrite=overwrite, keep=["-o"] if resume else [])
+    opts = dict(flight_options or {})
+    inputs = [Path(pack), Path(flight)] + [Path(opts[k]) for k in ("srt", "images", "camera")
+                                           if opts.get(k)]
+    check_outputs({"-o": fixes_path, "--geojson": geojson, "--kml": kml, "--track": track},
+                  inputs, overwrite=overwrite, keep=["-o", "--track"] if resume else [])
     extract.set_threads(threads)
-    frames = flights.read_flight(Path(flight), **dict(flight_options or {}))
+    frames = time_order(flights.read_flight(Path(flight), **opts), str(flight))
     loc = Localizer(pack, conf, device=device)
+    loc.set_start(prior)
     t0 = time.perf_counter()
     run = 0
-    with FixWriter(fixes_path, profile, resume=resume) as writer:
+    with FixWriter(fixes_path, profile, resume=resume) as writer, \
+            TrackWriter(track, loc.pack.crs, resume=resume) as tracker:
         if writer.done:
             logger.info("%s: resuming after %d frames", fixes_path, len(writer.done))
         done = {f.image: f for f in writer.rows}
@@ -427,6 +555,7 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
                 if not fix.ok:
                     logger.info("%s: %s %s", frame.name, fix.status, fix.message)
                 writer.write(fix)
+                tracker.write(frame.name, loc.flight)
                 run += 1
         finally:  # interrupted too: the tracks hold every fix made so far
             write_tracks(writer.rows, geojson, kml)

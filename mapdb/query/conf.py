@@ -66,13 +66,34 @@ class QueryConf(Conf):
                                        min=0, min_open=True)
     free_tilt_sigma_deg: float = option(3.0, "without a logged attitude: 1-sigma of the camera's "
                                         "tilt from nadir, degrees", min=0, min_open=True)
-    pose_inflation: float = option(1.0, "reprojection residuals are worth this much less than "
+    pose_inflation: float = option(2.1, "reprojection residuals are worth this much less than "
                                    "independent ones (correlated matching errors); calibrated",
                                    min=1)
     max_alt_err: float = option(0.3, "refuse a fix whose camera height differs from the logged "
                                 "altitude by more than this fraction", min=0, min_open=True)
     max_tilt_err_deg: float = option(10.0, "refuse a fix whose camera tilt differs from the logged "
                                      "attitude by more than this", min=0, min_open=True)
+    # flight continuity
+    independent: bool = option(False, "localize every frame alone (the paper); default: a track "
+                               "filter over the flight gives search priors and gates fixes")
+    track_accel: float = option(2.0, "track filter: white acceleration noise, m/s^2", min=0,
+                                min_open=True)
+    max_speed_mps: float = option(40.0, "fastest the platform flies, m/s (locks a track from "
+                                  "its first two fixes)", min=0, min_open=True)
+    max_gap_s: float = option(10.0, "a longer gap between frames drops the track lock", min=0,
+                              min_open=True)
+    track_misses: int = option(5, "frames in a row without a fix before the lock is dropped",
+                               min=1)
+    gate_p: float = option(0.999, "gate of a locked track (chi-square probability, 2 dof): a "
+                           "fix outside it is 'inconsistent'", choices=(0.99, 0.999))
+    track_reset_inliers: int = option(120, "a fix this well verified overrides an inconsistent "
+                                      "track, which restarts from it", min=1)
+    fix_floor_m: float = option(2.0, "added (1-sigma, metres) to every fix's uncertainty in the "
+                                "track filter: what the covariance does not model", min=0)
+    frame_interval_s: float = option(1.0, "time between frames that carry no timestamp, s",
+                                     min=0, min_open=True)
+    search_tilt_deg: float = option(15.0, "the track predicts the camera; the frame centre may "
+                                    "be up to height x tan(this) away", min=0, max=80)
     # yaw hypotheses
     rotations: int = option(8, "yaw sweep size (the prior, its opposite, then 360/rotations "
                             "steps)", min=1, max=72)

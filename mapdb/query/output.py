@@ -141,6 +141,61 @@ def write_fixes(fixes: Iterable[Fix], path: Path, profile: bool = False) -> None
     tmp.replace(path)
 
 
+# -- the filtered track ----------------------------------------------------------------------
+TRACK_COLUMNS = ["image", "t", "state", "x", "y", "lat", "lon", "vx_mps", "vy_mps", "sigma_e_m",
+                 "sigma_n_m", "cov_en_m2"]
+
+
+class TrackWriter:
+    """track.csv (`--track`): the flight's filtered position after each frame, with its
+    covariance, in the working CRS and WGS84; empty cells while the track is not locked. A
+    separate output: fixes.csv stays one measured fix per frame. Without a path, nothing."""
+
+    def __init__(self, path: Optional[Path], crs, resume: bool = False) -> None:
+        self.crs = crs
+        self._f = None
+        if path is None:
+            return
+        path = Path(path)
+        keep = resume and path.is_file() and path.stat().st_size > 0
+        self._f = open(path, "a" if keep else "w", newline="", encoding="utf-8")
+        if not keep:
+            self._write(TRACK_COLUMNS)
+
+    def _write(self, cells: list) -> None:
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerow(cells)
+        self._f.write(buf.getvalue())
+        self._f.flush()
+
+    def write(self, image: str, flight) -> None:
+        if self._f is None:
+            return
+        from mapdb import geo
+
+        tr = flight.track
+        t = "" if flight.t_last is None else f"{flight.t_last:.3f}"
+        if not tr.locked:
+            self._write([image, t, tr.state.value] + [""] * (len(TRACK_COLUMNS) - 3))
+            return
+        x, y, vx, vy = (float(v) for v in tr.x)
+        lon, lat = (float(v[0]) for v in geo.to_lonlat([x], [y], self.crs))
+        p = tr.p
+        self._write([image, t, tr.state.value, f"{x:.3f}", f"{y:.3f}", _DEG.format(lat),
+                     _DEG.format(lon), f"{vx:.3f}", f"{vy:.3f}", f"{math.sqrt(p[0, 0]):.2f}",
+                     f"{math.sqrt(p[1, 1]):.2f}", f"{p[0, 1]:.3f}"])
+
+    def close(self) -> None:
+        if self._f is not None and not self._f.closed:
+            self._f.close()
+
+    def __enter__(self) -> "TrackWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 # -- tracks ----------------------------------------------------------------------------------
 def _atomic_write(path: Path, text: str) -> None:
     path = Path(path)

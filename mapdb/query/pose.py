@@ -14,7 +14,8 @@ true north and heights are true metres.
 Two solvers, compared in `tests/test_pose.py` and the benchmark (DESIGN.md):
 - "pnp": OpenCV's planar IPPE (or SQPnP when the points are not coplanar), then Levenberg-Marquardt
   on the reprojection error (`solvePnPRefineLM`), with lens distortion;
-- "homography": Zhang's decomposition of the plane-to-image homography with K (planar only).
+- "homography": Zhang's decomposition of the plane-to-image homography with K (planar only, no
+  refinement and no attitude prior: the simpler solver it is measured against).
 
 The position's covariance comes from the reprojection residuals propagated through the Jacobian
 of the projection (`covariance`), in true metres east/north.
@@ -55,6 +56,7 @@ class CameraPose:
     focal_px: float  # the focal length used (of the solved image)
     focal_estimated: bool  # ... estimated from the match, not given
     method: str
+    cov_tilt: Optional[np.ndarray] = None  # (2, 2) covariance of (roll, pitch), degrees^2
 
     @property
     def tilt_deg(self) -> float:
@@ -262,7 +264,7 @@ def solve(img: np.ndarray, world: np.ndarray, k: Intrinsics, frame: LocalFrame,
     sol = solve_pnp(obj, img, k) if method == "pnp" else solve_homography(obj, img, k)
     if sol is None:
         return None
-    if prior is None and inflation == 1.0:
+    if method == "homography":  # the decomposition as it is: the baseline it is measured as
         return _pose(obj, img, k, sol, frame, method, False)
     return _map_pose(obj, img, k, sol, frame, method, prior, inflation)
 
@@ -359,4 +361,5 @@ def _map_pose(obj, img, k: Intrinsics, sol, frame: LocalFrame, method: str,
     x, y = frame.to_grid(p[3:5])
     return CameraPose(float(x), float(y), float(p[5]), float(p[0] % 360.0), float(p[1]),
                       float(p[2]), float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))), len(obj),
-                      cov[3:5, 3:5], k.focal_px, False, method + "+prior" if prior else method)
+                      cov[3:5, 3:5], k.focal_px, False, method + "+prior" if prior else method,
+                      cov[1:3, 1:3])

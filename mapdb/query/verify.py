@@ -82,6 +82,20 @@ class Policy:
                   and distance(v.xy, best.xy) > self.conf.distinct_m]
         return max(others, key=lambda v: v.evidence, default=None)
 
+    @property
+    def gate_d2(self) -> float:
+        from mapdb.query.track import CHI2_2D
+
+        return CHI2_2D[self.conf.gate_p]
+
+    def gate(self, d2: float, inliers: int) -> Status:
+        """A fix `d2` (squared Mahalanobis distance) from a locked track's prediction: OK inside
+        the gate, OK outside it only when verified far better than a track's frame (the track
+        then restarts from it), otherwise INCONSISTENT."""
+        if d2 <= self.gate_d2 or inliers >= self.conf.track_reset_inliers:
+            return Status.OK
+        return Status.INCONSISTENT
+
     def decide(self, verified: Sequence[Candidate]) -> Decision:
         best = self.best(verified)
         if best is None:

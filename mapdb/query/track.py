@@ -1,0 +1,245 @@
+"""Flight continuity: a constant-velocity Kalman filter over the fixes of one flight.
+
+Why a dozen lines of numpy and not filterpy: the state is four numbers (x, y, vx, vy in the
+working CRS, metres), the model is linear, and the filter must expose its prediction and
+innovation covariance to the query (search prior, gating) and reset on gaps; the arithmetic is
+shorter than the adapter, and one dependency fewer ships on the drone.
+
+- predict(t): the position and covariance where the next frame must be (process noise: white
+  acceleration of `accel` m/s^2);
+- gate(fix): the Mahalanobis distance of a fix from the prediction, against its own
+  covariance plus the track's;
+- update(fix): fuse it. The track locks after two mutually consistent fixes (the second within
+  the gate of the first plus any speed up to `max_speed`); a time gap, or too many frames
+  without a fix, drops the lock.
+The filter never invents positions: fixes.csv stays one measured fix per frame; the filtered
+track is a separate output.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from datetime import datetime
+from enum import Enum
+from typing import Optional
+
+import numpy as np
+
+CHI2_2D = {0.99: 9.210, 0.999: 13.816}
+
+
+class TrackState(str, Enum):
+    EMPTY = "empty"  # no fix yet (or reset)
+    TENTATIVE = "tentative"  # one fix: not yet a track
+    LOCKED = "locked"  # two or more consistent fixes: the prediction is trusted
+
+    def __str__(self) -> str:
+        return self.value
+
+
+def parse_time(text: Optional[str]) -> Optional[float]:
+    """Seconds since the epoch from an ISO 8601 timestamp (a naive one is taken as UTC), None
+    when absent or unreadable."""
+    if not text:
+        return None
+    t = text.strip().replace("Z", "+00:00")
+    try:
+        d = datetime.fromisoformat(t)
+    except ValueError:
+        return None
+    if d.tzinfo is None:
+        from datetime import timezone
+
+        d = d.replace(tzinfo=timezone.utc)
+    return d.timestamp()
+
+
+@dataclass(frozen=True)
+class Prediction:
+    t: float
+    xy: np.ndarray  # (2,)
+    cov: np.ndarray  # (2, 2) position covariance, m^2
+    velocity: np.ndarray  # (2,) m/s
+
+    def radius(self, n_sigma: float = 3.0) -> float:
+        """Half the major axis of the n-sigma ellipse, metres."""
+        return n_sigma * math.sqrt(max(float(np.linalg.eigvalsh(self.cov).max()), 0.0))
+
+
+@dataclass
+class Track:
+    accel: float = 2.0  # white-acceleration process noise, m/s^2
+    max_speed: float = 40.0  # m/s: bounds the velocity of a track from a single fix
+    max_gap_s: float = 10.0  # a longer gap in time resets the track
+    max_misses: int = 5  # frames in a row without an accepted fix before the lock is dropped
+    gate_p: float = 0.999  # gate probability (chi-square, 2 dof)
+    state: TrackState = TrackState.EMPTY
+    x: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    p: np.ndarray = field(default_factory=lambda: np.eye(4))
+    t: Optional[float] = None
+    misses: int = 0
+
+    def reset(self) -> None:
+        self.state, self.t, self.misses = TrackState.EMPTY, None, 0
+
+    @property
+    def locked(self) -> bool:
+        return self.state is TrackState.LOCKED
+
+    def _f_q(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        f = np.eye(4)
+        f[0, 2] = f[1, 3] = dt
+        q1 = self.accel ** 2 * np.array([[dt ** 4 / 4, dt ** 3 / 2], [dt ** 3 / 2, dt ** 2]])
+        q = np.zeros((4, 4))
+        q[np.ix_([0, 2], [0, 2])] = q1
+        q[np.ix_([1, 3], [1, 3])] = q1
+        return f, q
+
+    def predict(self, t: float) -> Optional[Prediction]:
+        """Where the frame at time `t` must be (None without a track). A gap beyond
+        `max_gap_s`, or time running backwards, resets the track."""
+        if self.state is TrackState.EMPTY or self.t is None:
+            return None
+        dt = t - self.t
+        if dt < 0 or dt > self.max_gap_s:
+            self.reset()
+            return None
+        f, q = self._f_q(dt)
+        x, p = f @ self.x, f @ self.p @ f.T + q
+        return Prediction(t, x[:2].copy(), p[:2, :2].copy(), x[2:].copy())
+
+    def distance2(self, pred: Prediction, xy, cov) -> float:
+        """Squared Mahalanobis distance of a measured position from the prediction."""
+        s = pred.cov + np.asarray(cov, np.float64)
+        d = np.asarray(xy, np.float64) - pred.xy
+        return float(d @ np.linalg.solve(s, d))
+
+    def consistent(self, pred: Optional[Prediction], xy, cov) -> bool:
+        return pred is None or self.distance2(pred, xy, cov) <= CHI2_2D[self.gate_p]
+
+    def update(self, t: float, xy, cov) -> None:
+        """Fuse a fix (position, covariance m^2) taken at time `t`."""
+        xy, cov = np.asarray(xy, np.float64), np.asarray(cov, np.float64)
+        if self.state is TrackState.EMPTY:
+            self.x = np.array([xy[0], xy[1], 0.0, 0.0])
+            self.p = np.zeros((4, 4))
+            self.p[:2, :2] = cov
+            self.p[2:, 2:] = np.eye(2) * (self.max_speed / 2) ** 2  # any speed, up to max
+            self.state, self.t, self.misses = TrackState.TENTATIVE, t, 0
+            return
+        f, q = self._f_q(t - self.t)
+        x, p = f @ self.x, f @ self.p @ f.T + q
+        h = np.zeros((2, 4))
+        h[0, 0] = h[1, 1] = 1.0
+        s = h @ p @ h.T + cov
+        k = p @ h.T @ np.linalg.inv(s)
+        self.x = x + k @ (xy - h @ x)
+        self.p = (np.eye(4) - k @ h) @ p
+        self.p = (self.p + self.p.T) / 2
+        self.state, self.t, self.misses = TrackState.LOCKED, t, 0
+
+    def offer(self, t: float, xy, cov) -> None:
+        """`update`, except that a second fix inconsistent with a tentative track (one fix)
+        replaces it: one of the two was wrong, and the newer one is the better bet."""
+        if self.state is TrackState.TENTATIVE:
+            pred = self.predict(t)
+            if pred is not None and not self.consistent(pred, xy, cov):
+                self.reset()
+        self.update(t, xy, cov)
+
+    def miss(self) -> None:
+        """A frame without an accepted fix; too many in a row and the lock is dropped."""
+        self.misses += 1
+        if self.misses >= self.max_misses:
+            self.reset()
+
+
+@dataclass(frozen=True)
+class SearchPrior:
+    """Where one frame must be, and why: the locked track's prediction, the frame's own prior
+    (an INS estimate), or the flight's start prior."""
+
+    xy: np.ndarray  # (2,) working CRS
+    radius: float  # metres: the frame centre is searched within this of xy
+    source: str  # 'track' | 'frame' | 'start'
+
+
+@dataclass(frozen=True)
+class StartPrior:
+    """`--prior LAT,LON,RADIUS_M`: where the flight starts, used until the track locks."""
+
+    lat: float
+    lon: float
+    radius_m: float
+
+    @classmethod
+    def parse(cls, text: str) -> "StartPrior":
+        from mapdb.errors import InputError
+
+        try:
+            lat, lon, r = (float(v) for v in text.split(","))
+        except ValueError:
+            raise InputError(f"--prior {text!r}: give LAT,LON,RADIUS_M, e.g. "
+                             "46.8426,-91.9945,300") from None
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+            raise InputError(f"--prior {text!r}: latitude must be in -90..90 and longitude in "
+                             "-180..180 (LAT comes first)")
+        if not (math.isfinite(r) and r > 0):
+            raise InputError(f"--prior {text!r}: the radius must be a positive number of metres")
+        return cls(lat, lon, r)
+
+
+class Flight:
+    """What a flight teaches its next frame: the track, and how its logged yaw relates to the
+    truth. `begin(frame)` says where to search; `end(...)` fuses (or gates) the frame's fix."""
+
+    def __init__(self, track: Track, interval_s: float = 1.0,
+                 start: Optional[SearchPrior] = None) -> None:
+        from mapdb.query.hypotheses import YawMemory
+
+        self.track = track
+        self.yaw = YawMemory()
+        self.interval_s = interval_s
+        self.start = start
+        self.t_last: Optional[float] = None
+        self.heading: Optional[float] = None  # estimated yaw of the last accepted fix
+        self.fixes = 0
+
+    def reset(self) -> None:
+        from mapdb.query.hypotheses import YawMemory
+
+        self.track.reset()
+        self.yaw = YawMemory()
+        self.t_last, self.heading, self.fixes = None, None, 0
+
+    def time_of(self, timestamp: Optional[str]) -> float:
+        """The frame's time: its timestamp, else `interval_s` after the previous frame."""
+        t = parse_time(timestamp)
+        if t is None:
+            t = (self.t_last if self.t_last is not None else 0.0) + self.interval_s
+        return t
+
+    def prediction(self, t: float) -> Optional[Prediction]:
+        pred = self.track.predict(t)
+        return pred if self.track.locked else None
+
+
+def time_order(frames: list, where: str = "the flight") -> list:
+    """Frames in time order (stable): by timestamp when every frame has one, else as given.
+    Out-of-order and duplicate times are said once in the log."""
+    import logging
+
+    log = logging.getLogger(__name__)
+    times = [parse_time(f.timestamp) for f in frames]
+    if len(frames) < 2 or any(t is None for t in times):
+        if any(t is not None for t in times) and any(t is None for t in times):
+            log.warning("%s: some frames have no timestamp; keeping the file order", where)
+        return list(frames)
+    order = sorted(range(len(frames)), key=lambda i: times[i])
+    if order != list(range(len(frames))):
+        log.warning("%s: frames are not in time order; localizing them in time order", where)
+    dup = len(times) - len(set(times))
+    if dup:
+        log.warning("%s: %d frames share a timestamp with another", where, dup)
+    return [frames[i] for i in order]

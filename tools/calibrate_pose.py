@@ -1,0 +1,169 @@
+"""Calibrate the camera pose's uncertainty on simulated flights over the bundled sample maps.
+
+    python tools/calibrate_pose.py [--frames 20] [--out benchmarks/calibration_pose.json]
+
+Nothing here looks at the benchmark flights (LEVIR, NAIP, Brighton): the numbers are fitted on
+the synthetic sample village in both seasons (a pack of one, frames rendered from the other),
+then reported on the benchmark by tools/benchmark.py.
+
+What is fitted:
+- `pose_inflation` (kappa): cross-date matching errors are correlated (shadows, blur, seasonal
+  texture), so N correspondences carry less information than N independent ones and the
+  reprojection-based covariance is too small. kappa is the robust scale of the tilt errors in
+  units of their predicted sigma, from poses solved *without* any attitude prior: kappa = 1.4826
+  x median(|z|), z = (estimated - true roll or pitch) / sigma. The pose then weighs its
+  residuals at sigma x kappa against the attitude prior.
+- With kappa set, the 95 % position ellipses are checked: the fraction of fixes whose true
+  position lies inside (Mahalanobis d^2 < 5.991), with a logged attitude (noise 1 deg, trusted
+  at 1 deg) and without one (nadir prior).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+WORK = REPO / "out" / "calibration"
+CHI2_95_2D = 5.991
+
+
+def flights(frames: int) -> list[dict]:
+    """Simulated flights over the sample maps: (pack season, frame season) both ways, three
+    altitude bands, tilt up to 4 deg."""
+    out = []
+    for i, (alt, seed) in enumerate([((80.0, 120.0), 11), ((120.0, 180.0), 12),
+                                     ((160.0, 240.0), 13)]):
+        for pack, world in (("summer", "autumn"), ("autumn", "summer")):
+            out.append(dict(pack=pack, world=world, name=f"{world}-{int(alt[0])}-{seed}",
+                            sim=dict(pattern="random", n_frames=frames, alt_m=alt, hfov_deg=60.0,
+                                     size=(640, 480), seed=seed + 10 * (pack == "autumn"),
+                                     tilt_deg=4.0, attitude_noise_deg=1.0)))
+    return out
+
+
+def ensure(work: Path, frames: int) -> tuple[dict, list]:
+    from mapdb.build import build
+    from mapdb.demo import SAMPLE
+    from mapdb.simulate import simulate
+
+    packs = {}
+    for season in ("summer", "autumn"):
+        p = work / f"sample_{season}.h5"
+        if not p.is_file():
+            build([SAMPLE / f"sample_{season}.tif"], p, overwrite=True, progress=False)
+        packs[season] = p
+    runs = []
+    for f in flights(frames):
+        d = work / "flights" / f"{f['name']}-{f['pack']}"
+        csv_path = d / "flight.csv"
+        if not (d / ".complete").is_file():
+            simulate(SAMPLE / f"sample_{f['world']}.tif", d, overwrite=True, **f["sim"])
+            (d / ".complete").write_text("ok\n")
+        runs.append((f, csv_path))
+    return packs, runs
+
+
+def collect(pack: Path, csv_path: Path, conf: dict, with_attitude: bool) -> list[dict]:
+    """Per ok fix: position error (east, north metres), its covariance, tilt errors and sigmas."""
+    import csv
+    import dataclasses
+
+    from mapdb import flight, geo
+    from mapdb.query import Localizer
+
+    class Recording(Localizer):
+        def _camera_pose(self, shot, cand):
+            cp, why = super()._camera_pose(shot, cand)
+            self.last_pose = cp
+            return cp, why
+
+    truth = {r["image"]: r for r in csv.DictReader(open(csv_path, newline=""))}
+    loc = Recording(pack, conf)
+    out = []
+    for fr in flight.read_flight(csv_path):
+        if not with_attitude:
+            fr = dataclasses.replace(fr, roll_deg=None, pitch_deg=None)
+        loc.last_pose = None
+        fix = loc.localize(fr)
+        cp = loc.last_pose
+        if not fix.ok or cp is None or fix.position is None or fix.position.value != "camera":
+            continue
+        t = truth[fr.name]
+        tx, ty = (float(v) for v in geo.from_lonlat(float(t["lon"]), float(t["lat"]),
+                                                    loc.pack.crs))
+        from mapdb.query.pose import LocalFrame
+
+        lf = LocalFrame.at(loc.pack.crs, tx, ty)
+        err = lf.to_local(np.array([[fix.x, fix.y]]))[0]
+        out.append(dict(image=fr.name, err=err.tolist(), cov=cp.cov_en.tolist(),
+                        droll=cp.roll_deg - float(t["true_roll_deg"]),
+                        dpitch=cp.pitch_deg - float(t["true_pitch_deg"]),
+                        sroll=math.sqrt(cp.cov_tilt[0, 0]), spitch=math.sqrt(cp.cov_tilt[1, 1]),
+                        alt=float(t["alt_agl_m"]), inliers=fix.inliers))
+    return out
+
+
+def coverage(rows: list[dict]) -> dict:
+    d2 = []
+    for r in rows:
+        e, c = np.array(r["err"]), np.array(r["cov"])
+        try:
+            d2.append(float(e @ np.linalg.solve(c, e)))
+        except np.linalg.LinAlgError:
+            continue
+    d2 = np.array(d2)
+    err = np.array([math.hypot(*r["err"]) for r in rows])
+    return dict(n=len(rows), inside_95=float(np.mean(d2 < CHI2_95_2D)) if len(d2) else None,
+                median_error_m=float(np.median(err)) if len(err) else None,
+                p90_error_m=float(np.percentile(err, 90)) if len(err) else None)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=20, help="frames per simulated flight")
+    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "calibration_pose.json")
+    ap.add_argument("--workdir", type=Path, default=WORK)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args(argv)
+    from mapdb import extract
+
+    extract.set_threads(args.threads)
+    args.workdir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    packs, runs = ensure(args.workdir, args.frames)
+    # 1. kappa from poses without any attitude prior
+    free = {"pose_inflation": 1.0, "free_tilt_sigma_deg": 90.0}
+    z = []
+    for f, csv_path in runs:
+        for r in collect(packs[f["pack"]], csv_path, free, with_attitude=False):
+            z += [r["droll"] / r["sroll"], r["dpitch"] / r["spitch"]]
+    z = np.array(z)
+    kappa = float(1.4826 * np.median(np.abs(z)))
+    print(f"kappa = {kappa:.2f} from {len(z) // 2} poses", file=sys.stderr)
+    # 2. position ellipses with kappa, with and without a logged attitude
+    conf = {"pose_inflation": max(1.0, round(kappa, 1))}
+    report = {"kappa": kappa, "pose_inflation": conf["pose_inflation"], "n_poses": len(z) // 2}
+    for label, att in (("logged attitude (1 deg noise)", True), ("no attitude", False)):
+        rows = []
+        for f, csv_path in runs:
+            rows += collect(packs[f["pack"]], csv_path, conf, with_attitude=att)
+        report[label] = coverage(rows)
+        print(f"{label}: {report[label]}", file=sys.stderr)
+    report["seconds"] = round(time.perf_counter() - t0, 1)
+    report["command"] = "python tools/calibrate_pose.py " + " ".join(argv or sys.argv[1:])
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=1) + "\n")
+    print(json.dumps(report, indent=1))
+    return report
+
+
+if __name__ == "__main__":
+    main()
