@@ -104,8 +104,12 @@ class _Outputs:
 
 def _one(loc, lf: LiveFrame, outs: _Outputs, sources: Sequence, camera: CameraOptions):
     """Localize one live frame and send its fix: (Fix, FrameRecord)."""
+    from mapdb.flight.sync import iso_utc
+
     start = time.time()
     frame = prior_sources.fill(camera.apply(lf.frame), lf, sources)
+    if frame.timestamp is None:  # the track filter's clock: the capture time
+        frame = replace(frame, timestamp=iso_utc(lf.capture_s))
     fix = loc.localize(frame, lf.image)
     t_fix = time.time()
     sent = outs.send(fix, lf.capture_s, frame.alt_agl_m)
