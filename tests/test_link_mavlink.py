@@ -282,3 +282,19 @@ def test_an_address_that_cannot_be_opened_is_one_line(address, why):
 def test_unknown_message_names_are_refused():
     with pytest.raises(LinkError, match="odometr.*choose from gps_input"):
         MavlinkOptions("udpout:127.0.0.1:14550", messages=("odometr",))
+
+
+def test_telemetry_history_covers_a_backlog():
+    """A frame localized long after its capture (a --keep-all backlog) still finds the
+    telemetry of its capture time; samples older than twice the history expire."""
+    buf = TelemetryBuffer(keep_s=60.0)
+    for i in range(4000):  # 200 s at 20 Hz
+        buf.add("attitude", {"yaw_deg": float(i)}, t=1000.0 + i * 0.05)
+    assert buf.at("attitude", 1150.01)["yaw_deg"] == 3000.0  # 50 s old: kept
+    assert buf.at("attitude", 1199.96)["yaw_deg"] == 3999.0
+    assert buf.at("attitude", 1010.0) is None  # 190 s before the newest: gone
+    assert len(buf._t["attitude"]) <= 2 * 60 * 20 + 2
+    assert buf.at("attitude", 1300.0) is None and buf.at("altitude", 1150.0) is None
+    buf.add("attitude", {"yaw_deg": -1.0}, t=1199.02)  # a late packet keeps the order
+    assert buf.at("attitude", 1199.021)["yaw_deg"] == -1.0
+    assert buf.latest("attitude") == (1000.0 + 3999 * 0.05, {"yaw_deg": 3999.0})

@@ -102,21 +102,25 @@ class Autopilot:
         self.conn.close()
 
 
-def bench(pack: Path, flight: Path, work: Path, rate: float, port: int, threads: int) -> dict:
-    """One run at `rate` frames/s; the measured numbers."""
+def bench(pack: Path, flight: Path, work: Path, rate: float, port: int, threads: int,
+          keep_all: bool = False) -> dict:
+    """One run at `rate` frames/s (every frame localized with `keep_all`: the throughput when
+    the localizer never waits); the measured numbers."""
     rows = list(csv.DictReader(open(flight / "flight.csv", newline="")))
     truth = {r["image"]: {k: float(r[k]) for k in ("lat", "lon", "alt_agl_m", "yaw_deg", "roll_deg",
                                                     "pitch_deg")} for r in rows}
-    live = work / f"live_{rate:g}"
+    tag = f"{rate:g}" + ("_all" if keep_all else "")
+    live = work / f"live_{tag}"
     shutil.rmtree(live, ignore_errors=True)
     live.mkdir(parents=True)
-    stats, fixes = work / f"stats_{rate:g}.json", work / f"fixes_{rate:g}.csv"
+    stats, fixes = work / f"stats_{tag}.json", work / f"fixes_{tag}.csv"
     ap = Autopilot(port)
     load0 = os.getloadavg()[0]
     cmd = [sys.executable, "-m", "mapdb", "run", str(pack), "--source", str(live),
            "--mavlink", f"udpout:127.0.0.1:{port}", "--mount", "fixed", "--hfov", "60",
            "--stop-after-idle", f"{max(3.0, 2.0 / rate + 1.0):g}",
            "--stats", str(stats), "--fixes", str(fixes), "--threads", str(threads), "--overwrite"]
+    cmd += ["--keep-all"] if keep_all else []
     proc = subprocess.Popen(cmd, env={**os.environ, "PYTHONPATH": str(ROOT)},
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
@@ -150,6 +154,7 @@ def bench(pack: Path, flight: Path, work: Path, rate: float, port: int, threads:
     if proc.returncode != 0:
         raise SystemExit(f"mapdb run failed:\n{out}")
     res = measure(json.loads(stats.read_text()), ap.received, truth, rate, out)
+    res["keep_all"] = keep_all
     res["load_avg"] = (load0, os.getloadavg()[0])  # the machine's 1-min load before / after
     return res
 
@@ -197,7 +202,8 @@ def markdown(results: list[dict], cmd: str) -> str:
     for r in results:
         s = r["mapdb"]
         lines.append(
-            f"| {r['rate_in']:g} | {s['frames_localized']} / {s['frames_arrived']} "
+            f"| {r['rate_in']:g}{' (keep-all)' if r.get('keep_all') else ''} | "
+            f"{s['frames_localized']} / {s['frames_arrived']} "
             f"({s['frames_dropped']}) | {r['ok_fixes']} | {r['gps_input_received']} "
             f"({len(r['missing'])} missing) | {f(s['latency_ms_median'])} / "
             f"{f(s['latency_ms_p95'])} ms | {f(r['rx_latency_ms_median'])} / "
@@ -215,6 +221,8 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("bench_run_out"))
     ap.add_argument("--rate", type=float, action="append", default=None,
                     help="frames/s written (repeatable; default 0.2 and 2)")
+    ap.add_argument("--keep-all-rate", type=float, default=5.0,
+                    help="one more run at this rate localizing every frame (0: none)")
     ap.add_argument("--port", type=int, default=14561)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--markdown", type=Path, default=None)
@@ -222,6 +230,8 @@ def main() -> None:
     a.work.mkdir(parents=True, exist_ok=True)
     pack, flight = (a.pack, a.flight) if a.pack and a.flight else demo_inputs(a.work)
     results = [bench(pack, flight, a.work, r, a.port, a.threads) for r in (a.rate or [0.2, 2.0])]
+    if a.keep_all_rate > 0:
+        results.append(bench(pack, flight, a.work, a.keep_all_rate, a.port, a.threads, True))
     for r in results:
         print(json.dumps({k: v for k, v in r.items() if k != "summary_text"}, indent=1))
     if a.markdown:

@@ -24,11 +24,11 @@ attitude through `mapdb.camera.from_aerospace` with the down-looking mount turne
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 import threading
 import time
-from collections import deque
 from pathlib import Path
 from typing import Any, Callable, Mapping, Optional, Sequence
 
@@ -42,38 +42,47 @@ logger = logging.getLogger(__name__)
 PriorFn = Callable[[Any], Mapping[str, Any]]  # LiveFrame -> Frame fields
 MOUNTS = ("gimbal", "fixed")
 MAX_AGE_S = 0.5  # telemetry further than this from the capture is not this frame's
+KEEP_S = 600.0  # telemetry history kept: frames of a --keep-all backlog wait minutes
 
 
 class TelemetryBuffer:
     """Recent telemetry samples per kind ('attitude', 'altitude', 'gps'), thread-safe: the
-    MAVLink reader adds, the localizer reads the sample nearest a capture time."""
+    MAVLink reader adds, the localizer reads the sample nearest a capture time. At least
+    `keep_s` (at most twice that) is kept: it must cover the longest a frame waits before it is
+    localized (a --keep-all backlog)."""
 
-    def __init__(self, keep_s: float = 10.0) -> None:
+    def __init__(self, keep_s: float = KEEP_S) -> None:
         self.keep_s = keep_s
-        self._data: dict[str, deque] = {}
+        self._t: dict[str, list] = {}
+        self._v: dict[str, list] = {}
         self._lock = threading.Lock()
 
     def add(self, kind: str, values: dict, t: Optional[float] = None) -> None:
         t = time.time() if t is None else t
         with self._lock:
-            q = self._data.setdefault(kind, deque())
-            q.append((t, values))
-            while q and q[0][0] < t - self.keep_s:
-                q.popleft()
+            ts, vs = self._t.setdefault(kind, []), self._v.setdefault(kind, [])
+            i = bisect.bisect_right(ts, t)  # receive times rarely go backwards; keep them sorted
+            ts.insert(i, t)
+            vs.insert(i, values)
+            old = bisect.bisect_left(ts, ts[-1] - self.keep_s)
+            if old > len(ts) // 2:  # drop the expired half at once (amortized O(1))
+                del ts[:old], vs[:old]
 
     def at(self, kind: str, t: float, max_age_s: float = MAX_AGE_S) -> Optional[dict]:
         """The sample of `kind` nearest to time `t`, None when none is within `max_age_s`."""
         with self._lock:
-            q = list(self._data.get(kind, ()))
-        if not q:
-            return None
-        ts, vals = min(q, key=lambda s: abs(s[0] - t))
-        return vals if abs(ts - t) <= max_age_s else None
+            ts, vs = self._t.get(kind, []), self._v.get(kind, [])
+            i = bisect.bisect_left(ts, t)
+            near = [j for j in (i - 1, i) if 0 <= j < len(ts)]
+            if not near:
+                return None
+            j = min(near, key=lambda k: abs(ts[k] - t))
+            return vs[j] if abs(ts[j] - t) <= max_age_s else None
 
     def latest(self, kind: str) -> Optional[tuple[float, dict]]:
         with self._lock:
-            q = self._data.get(kind)
-            return q[-1] if q else None
+            ts = self._t.get(kind)
+            return (ts[-1], self._v[kind][-1]) if ts else None
 
 
 def mount_matrix(camera_yaw_deg: float = 0.0) -> np.ndarray:
