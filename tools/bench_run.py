@@ -6,9 +6,11 @@ process, and this script plays the autopilot on 127.0.0.1:PORT: it sends HEARTBE
 (the body attitude of a camera fixed looking down, `--mount fixed`, that has the flight's true
 camera attitude) and GLOBAL_POSITION_INT (the true height): the frames' priors; GPS_RAW_INT
 (the true position, for mapdb's comparison); and it decodes every GPS_INPUT that comes back.
-Reported: every fix mapdb made arrived decoded (matched by time_usec = capture time); mapdb's
-own capture -> output latency (median, p95) and the receive latency seen here; the sustained
-rate; the error of the received positions against the truth; the machine's load.
+The first frame is a warm-up, localized alone (cold models and caches; its latency is
+reported apart); the others are streamed at the rate. Reported over them: every fix mapdb made
+arrived decoded (matched by time_usec = capture time); mapdb's own capture -> output latency
+(median, p95) and the receive latency seen here; the sustained rate; the error of the received
+positions against the truth; the machine's load.
 
     python tools/bench_run.py                      # the `mapdb demo` flight, 0.2 and 2 frames/s
     python tools/bench_run.py --rate 1 --work /tmp/b --markdown benchmarks/run_latency.md
@@ -138,14 +140,24 @@ def bench(pack: Path, flight: Path, work: Path, rate: float, port: int, threads:
         proc.kill()
         raise SystemExit("mapdb run did not start:\n" + "".join(lines))
     time.sleep(0.5)
-    t0 = time.time()
-    for i, r in enumerate(rows):
-        time.sleep(max(0.0, t0 + i / rate - time.time()))
+
+    def shoot(r: dict) -> None:
         ap.truth = truth[r["image"]]
         time.sleep(0.06)  # the autopilot's telemetry for this frame is out before its capture
         tmp = live / f".{r['image']}"
         shutil.copyfile(flight / r["image"], tmp)
         os.replace(tmp, live / r["image"])  # appears complete (a camera writing in place works too)
+
+    # warm-up: the first frame is localized alone (models and caches are cold: minutes of a
+    # real drone before takeoff); the clock of the streamed frames starts after its fix
+    shoot(rows[0])
+    end = time.time() + 300
+    while time.time() < end and (not fixes.is_file() or len(fixes.read_text().splitlines()) < 2):
+        time.sleep(0.05)
+    t0 = time.time()
+    for i, r in enumerate(rows[1:]):
+        time.sleep(max(0.0, t0 + i / rate - time.time()))
+        shoot(r)
     proc.wait(timeout=600)
     reader.join(timeout=5)
     time.sleep(0.5)
@@ -159,14 +171,20 @@ def bench(pack: Path, flight: Path, work: Path, rate: float, port: int, threads:
     return res
 
 
+def pct(values: list, q: float):
+    return float(np.percentile(values, q)) if values else None
+
+
 def measure(stats: dict, received: list, truth: dict, rate: float, out: str) -> dict:
+    """Numbers over the streamed frames (the warm-up frame, seq 0, reported apart)."""
     from pyproj import Geod
 
+    from mapdb.link.stats import FrameRecord, summary
+
     geod = Geod(ellps="WGS84")
-    by_time = {}
-    for t_rx, msg in received:
-        by_time[msg.time_usec] = (t_rx, msg)
-    ok = [f for f in stats["frames"] if f["status"] == "ok"]
+    by_time = {msg.time_usec: (t_rx, msg) for t_rx, msg in received}
+    frames = [f for f in stats["frames"] if f["seq"] > 0]
+    ok = [f for f in frames if f["status"] == "ok"]
     rx_lat, diff, errs, missing = [], [], [], []
     for f in ok:
         key = int(round(f["capture_s"] * 1e6))
@@ -178,14 +196,17 @@ def measure(stats: dict, received: list, truth: dict, rate: float, out: str) -> 
         diff.append(1000 * (t_rx - f["capture_s"]) - f["latency_ms"])
         t = truth[f["image"]]
         errs.append(geod.inv(t["lon"], t["lat"], msg.lon / 1e7, msg.lat / 1e7)[2])
-    s = stats["summary"]
-    return dict(rate_in=rate, ok_fixes=len(ok), gps_input_received=len(received),
-                missing=missing, mapdb=s,
-                rx_latency_ms_median=float(np.median(rx_lat)) if rx_lat else None,
-                rx_latency_ms_p95=float(np.percentile(rx_lat, 95)) if rx_lat else None,
-                rx_minus_mapdb_ms_max=float(max(diff)) if diff else None,
-                rx_minus_mapdb_ms_min=float(min(diff)) if diff else None,
-                error_m_median=float(np.median(errs)) if errs else None,
+    recs = [FrameRecord(**{k: v for k, v in f.items() if k not in ("latency_ms", "wait_ms")})
+            for f in frames]
+    whole = stats["summary"]
+    s = summary(recs, whole["frames_arrived"] - 1, whole["frames_dropped"])
+    warm = [f for f in stats["frames"] if f["seq"] == 0]
+    return dict(rate_in=rate, ok_fixes=len(ok), gps_input_received=len(received), missing=missing,
+                mapdb=s, warmup_latency_ms=warm[0]["latency_ms"] if warm else None,
+                rx_latency_ms_median=pct(rx_lat, 50), rx_latency_ms_p95=pct(rx_lat, 95),
+                rx_minus_mapdb_ms_max=max(diff) if diff else None,
+                rx_minus_mapdb_ms_min=min(diff) if diff else None,
+                error_m_median=pct(errs, 50),
                 summary_text="".join(out.strip().splitlines(True)[-4:]))
 
 
@@ -194,7 +215,8 @@ def markdown(results: list[dict], cmd: str) -> str:
              f"Command: `{cmd}` (2-core shared CPU; quote medians).", "",
              "| frames in /s | localized / arrived (dropped) | ok fixes | GPS_INPUT received | "
              "latency median / p95 (mapdb) | receive latency median / p95 | rx - mapdb (ms) | "
-             "sustained rate | error median | load avg |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "sustained rate | error median | warm-up frame | load avg |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def f(v, fmt=".0f"):
         return "-" if v is None else format(v, fmt)
@@ -209,7 +231,8 @@ def markdown(results: list[dict], cmd: str) -> str:
             f"{f(s['latency_ms_p95'])} ms | {f(r['rx_latency_ms_median'])} / "
             f"{f(r['rx_latency_ms_p95'])} ms | {f(r['rx_minus_mapdb_ms_min'], '.2f')} .. "
             f"{f(r['rx_minus_mapdb_ms_max'], '.2f')} | {f(s['rate_fps'], '.2f')} frames/s | "
-            f"{f(r['error_m_median'], '.1f')} m | {r['load_avg'][0]:.1f} / "
+            f"{f(r['error_m_median'], '.1f')} m | {f(r['warmup_latency_ms'])} ms | "
+            f"{r['load_avg'][0]:.1f} / "
             f"{r['load_avg'][1]:.1f} |")
     return "\n".join(lines) + "\n"
 
