@@ -135,7 +135,7 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
         from mapdb import terrain
 
         terrain_dem = terrain.open_dem(Path(dem), dem_scale)
-        terrain.check_covers(terrain_dem, wcrs, specs)
+        terrain.check_covers(terrain_dem, wcrs, *_footprint_points(mosaics, wcrs))
     model, minfo = extract.load_backbone(preset, weights, device=device, pretrained=pretrained)
     extract.set_threads(threads)
 
@@ -243,6 +243,20 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     logger.info("wrote %s: %d tiles (%d skipped below %.0f%% valid)", pack, n, len(specs) - n,
                 100 * min_valid)
     return pack
+
+
+def _footprint_points(mosaics, crs, n: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """An n x n grid of points inside each input's pixel footprint, in the working CRS."""
+    from mapdb import geo
+
+    xs, ys = [], []
+    for m in mosaics:
+        c, r = np.meshgrid((np.arange(n) + 0.5) * m.width / n, (np.arange(n) + 0.5) * m.height / n)
+        sx, sy = m.transform @ (c.ravel(), r.ravel())
+        wx, wy = geo.transform_xy(sx, sy, m.crs, crs)
+        xs.append(wx)
+        ys.append(wy)
+    return np.concatenate(xs), np.concatenate(ys)
 
 
 def _grid(dem) -> int:

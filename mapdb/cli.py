@@ -83,8 +83,9 @@ def _ints(text: str | None) -> list[int] | None:
 
 device_opt = click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu",
                           show_default=True, help="Torch device for the networks.")
-threads_opt = click.option("--threads", type=int, default=None,
-                           help="Torch CPU threads (default: torch's choice).")
+threads_opt = click.option("--threads", type=click.IntRange(min=1), default=None,
+                           help="Threads of every compute pool (torch, OpenCV, faiss, BLAS); "
+                           "default: the cores available minus one, or $MAPDB_THREADS.")
 overwrite_opt = click.option("--overwrite", is_flag=True, help="Replace an existing output.")
 
 

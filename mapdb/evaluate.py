@@ -37,7 +37,10 @@ DRIFT_M = 50.0  # drift: error strictly above
 RECALL_M = (5, 10, 25, 50)  # recall@r: error <= r
 RETRIEVAL_K = (1, 5, 10)  # recall@k of candidate tiles, when candidates and true tiles are known
 REQUIRED_COLUMNS = ("image", "status", "lat", "lon")
-_FLOAT_COLS = ("lat", "lon", "x", "y", "yaw_deg", "score", "ms_total")
+_FLOAT_COLS = ("lat", "lon", "x", "y", "yaw_deg", "score", "ms_total", "alt_m", "roll_deg",
+               "pitch_deg", "ground_lat", "ground_lon", "sigma_e_m", "sigma_n_m", "cov_en_m2",
+               "confidence")
+CHI2_95_2D = 5.991  # a 2-D Gaussian's 95 % ellipse: Mahalanobis d^2 below this
 _INT_COLS = ("inliers", "tile")
 
 PathLike = Union[str, Path]
@@ -149,14 +152,18 @@ def _match_names(names: Iterable[str], truth: dict) -> dict[str, str]:
 
 
 def frame_errors(fixes: list[dict], truth: dict[str, tuple[float, float]],
-                 gt_tiles: Optional[dict[str, frozenset]] = None) -> list[dict]:
+                 gt_tiles: Optional[dict[str, frozenset]] = None,
+                 position: str = "camera") -> list[dict]:
     """One record per ground-truth frame: the fix (if any) and its geodesic error in metres.
 
     Rows of `fixes` whose image has no ground truth are left out (logged). Truth frames with no row
     in `fixes` get status 'missing' and count as frames without a fix. A frame has a fix when its
     status is 'ok' and lat/lon are present; `error_m` is None otherwise.
     Keys: image, status, error_m, gt_lat, gt_lon, est_lat, est_lon, tile, ms_total, and gt_tile /
-    candidates when known.
+    candidates when known; with a fix, err_en (east, north metres of the fix from the truth),
+    and cov_en (2 x 2, m^2) and confidence when the fix carries them.
+    `position` "centre" scores the image centre's ground point (ground_lat / ground_lon, what
+    the paper reports) instead of lat / lon (the camera) — both come from one fixes.csv.
     """
     from pyproj import Geod
 
@@ -175,15 +182,24 @@ def frame_errors(fixes: list[dict], truth: dict[str, tuple[float, float]],
         seen.add(key)
         gt_lat, gt_lon = truth[key]
         lat, lon = r.get("lat"), r.get("lon")
+        if position == "centre" and r.get("ground_lat") is not None:
+            lat, lon = r.get("ground_lat"), r.get("ground_lon")
         status = str(r.get("status") or "")
         err = None
         if status == "ok" and lat is not None and lon is not None:
-            _, _, d = geod.inv(gt_lon, gt_lat, lon, lat)
+            az, _, d = geod.inv(gt_lon, gt_lat, lon, lat)
             err = round(float(d), 6)
         rec = dict(image=img, status=status, error_m=err, gt_lat=gt_lat, gt_lon=gt_lon,
                    est_lat=lat if err is not None else None,
                    est_lon=lon if err is not None else None,
                    tile=r.get("tile"), ms_total=r.get("ms_total"))
+        if err is not None:
+            rec["err_en"] = (err * math.sin(math.radians(az)), err * math.cos(math.radians(az)))
+            if r.get("sigma_e_m") is not None and r.get("sigma_n_m") is not None:
+                c = r.get("cov_en_m2") or 0.0
+                rec["cov_en"] = ((r["sigma_e_m"] ** 2, c), (c, r["sigma_n_m"] ** 2))
+            if r.get("confidence") is not None:
+                rec["confidence"] = r["confidence"]
         gtt = r.get("gt_tile") or (gt_tiles or {}).get(key)
         if gtt is not None:
             rec["gt_tile"] = frozenset(gtt)
@@ -238,6 +254,39 @@ def _timing(rows: Sequence[dict]) -> dict:
     return dict(ms_mean=mean, fps=1000.0 / mean if mean else None, ms_stages=per_stage)
 
 
+def calibration(per_frame: list[dict], bins: int = 10) -> Optional[dict]:
+    """How honest the fixes' uncertainty is: the fraction of fixes whose error lies inside their
+    own 95 % ellipse (should be about 0.95), and the reliability of `confidence` (binned
+    predicted probability of < 25 m vs the observed fraction). None when no fix carries either."""
+    with_cov = [p for p in per_frame if p.get("cov_en") is not None]
+    with_conf = [p for p in per_frame if p.get("confidence") is not None
+                 and p.get("error_m") is not None]
+    if not with_cov and not with_conf:
+        return None
+    d2 = []
+    for p in with_cov:
+        e, c = np.asarray(p["err_en"], float), np.asarray(p["cov_en"], float)
+        try:
+            d2.append(float(e @ np.linalg.solve(c, e)))
+        except np.linalg.LinAlgError:
+            continue
+    out: dict = {"n_cov": len(d2),
+                 "inside_95": float(np.mean(np.array(d2) < CHI2_95_2D)) if d2 else None}
+    if with_conf:
+        pred = np.array([p["confidence"] for p in with_conf], float)
+        ok = np.array([p["error_m"] < SUCCESS_M for p in with_conf])
+        edges = np.linspace(0, 1, bins + 1)
+        rel = []
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            sel = (pred >= lo) & ((pred < hi) if hi < 1 else (pred <= hi))
+            if sel.any():
+                rel.append(dict(lo=float(lo), hi=float(hi), n=int(sel.sum()),
+                                predicted=float(pred[sel].mean()), observed=float(ok[sel].mean())))
+        out.update(n_conf=len(with_conf), reliability=rel,
+                   brier=float(np.mean((pred - ok) ** 2)))
+    return out
+
+
 def metrics(per_frame: list[dict], fixes: Optional[list[dict]] = None) -> dict:
     """Metrics of `frame_errors` records (see the module docstring for the definitions).
 
@@ -270,6 +319,9 @@ def metrics(per_frame: list[dict], fixes: Optional[list[dict]] = None) -> dict:
         recall={str(r): _ratio(int((errs <= r).sum()), n) for r in RECALL_M},
     )
     m.update(_timing(fixes if fixes is not None else per_frame))
+    cal = calibration(per_frame)
+    if cal is not None:
+        m["calibration"] = cal
     rr = _retrieval_recall(per_frame)
     if rr is not None:
         m["retrieval_recall"] = rr

@@ -137,10 +137,17 @@ def extract_batch(model: nn.Module, images: Images,
     return {"global": glob.astype(np.float32), "dense": dense.astype(np.float16)}
 
 
-def set_threads(n: Optional[int]) -> None:
-    """Set torch's CPU thread count; None keeps torch's choice."""
-    if n is None:
-        return
-    if int(n) < 1:
+def set_threads(n: Optional[int]) -> int:
+    """Size every compute pool (torch, OpenCV, faiss, OpenBLAS) to `n` threads; None: mapdb's
+    default (the cores it may use minus one, see mapdb.threads). Returns the count."""
+    from mapdb import threads
+
+    if n is not None and int(n) < 1:
         raise InputError(f"--threads must be >= 1, got {n}")
-    torch.set_num_threads(int(n))
+    return threads.apply(n)
+
+
+def threads_in_use() -> Optional[int]:
+    from mapdb import threads
+
+    return threads.in_use()

@@ -150,33 +150,32 @@ class Terrain:
         return out.ravel()[:n].reshape(shape).astype(np.float64)
 
 
-def check_covers(dem: Dem, crs, specs: list[TileSpec], min_fraction: float = 0.99) -> float:
-    """Refuse a DEM whose extent does not hold the pack's tile centres; returns the fraction of
-    them with a known height (holes inside the DEM are unknown heights, logged, not refused)."""
+def check_covers(dem: Dem, crs, xs: np.ndarray, ys: np.ndarray,
+                 min_fraction: float = 0.99) -> float:
+    """Refuse a DEM whose extent does not hold the working-CRS points (samples of the inputs'
+    footprints); returns the fraction of them with a known height (holes inside the DEM are
+    unknown heights, logged, not refused)."""
     import rasterio
 
     from mapdb.geo import transform_xy
 
-    if not specs:
+    xs, ys = np.asarray(xs, np.float64), np.asarray(ys, np.float64)
+    if xs.size == 0:
         return 1.0
-    step = max(1, len(specs) // 4000)  # a sample of the tile centres is enough to tell
-    sample = specs[::step]
-    xs = np.array([s.center[0] for s in sample])
-    ys = np.array([s.center[1] for s in sample])
     with rasterio.open(dem.path) as src:
         dx, dy = transform_xy(xs, ys, crs, src.crs)
         cols, rows = ~src.transform @ (dx, dy)
         inside = (cols >= 0) & (rows >= 0) & (cols <= src.width) & (rows <= src.height)
     if inside.mean() < min_fraction:
-        raise GeorefError(f"--dem {dem.path} covers only {inside.mean():.0%} of the pack's "
-                          "tiles; give a DEM covering the whole input area, or build without "
+        raise GeorefError(f"--dem {dem.path} covers only {inside.mean():.0%} of the input "
+                          "area; give a DEM covering the whole input area, or build without "
                           "--dem")
     left, right, bottom, top = xs.min(), xs.max(), ys.min(), ys.max()
-    res = max(sample[0].gsd * sample[0].size / 4, (max(right - left, top - bottom) + 1) / 2048)
+    res = max(1.0, max(right - left, top - bottom) / 1024)
     terr = Terrain.from_dem(dem, crs, (left - res, bottom - res, right + res, top + res), res)
     known = float(np.isfinite(terr.height(xs, ys)).mean())
     if known < 1.0:
-        logger.warning("--dem %s: %.0f%% of the tile centres have no height (nodata); those "
+        logger.warning("--dem %s: %.0f%% of the input area has no height (nodata); those "
                        "parts of the map are treated as a plane", dem.path, 100 * (1 - known))
     return known
 

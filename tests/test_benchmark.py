@@ -44,14 +44,14 @@ def test_select_frames_and_methods(bench):
 
 def test_absent_data_is_skipped(bench, tmp_path):
     benches = bench.default_benchmarks(tmp_path / "no-data", frames=3)
-    assert [b.name for b in benches] == ["levir-austin", "naip-northdakota", "brighton",
-                                         "same-date"]
+    assert [b.name for b in benches] == ["levir-austin", "naip-northdakota", "relief",
+                                         "brighton", "same-date"]
     msgs = []
     report = bench.run_suite(benches, [], tmp_path / "work", tmp_path / "out", command="test",
                              frames=3, quick=True, log=msgs.append)
     assert report["benchmarks"] == {}
-    assert len(report["skipped"]) == 4 and all("data absent" in s for s in report["skipped"])
-    assert sum(m.startswith("skip benchmark") for m in msgs) == 4
+    assert len(report["skipped"]) == 5 and all("data absent" in s for s in report["skipped"])
+    assert sum(m.startswith("skip benchmark") for m in msgs) == 5
     md = (tmp_path / "out" / "results.md").read_text()
     assert "## Skipped" in md and "levir-austin" in md
     assert json.loads((tmp_path / "out" / "results.json").read_text())["meta"]["command"] == "test"
@@ -76,7 +76,7 @@ def test_one_method_one_benchmark(bench, make_geotiff, tmp_path):
     r = report["benchmarks"]["tiny"]
     assert not r["errors"] and not report["skipped"]
     m = r["methods"][method]
-    assert m["frames"] == 3 and m["conf"] == {"top_k": 1} and m["fps"] > 0
+    assert m["frames"] == 3 and m["conf"] == {"top_k": 1, "independent": True} and m["fps"] > 0
     per = m["per_flight"]["f1"]
     assert per["n_frames"] == 3 and per["n_missing"] == 0
     assert 0.0 <= per["sr_all"] <= 1.0

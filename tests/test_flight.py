@@ -75,6 +75,9 @@ def test_brighton_photos_parse(shared_data):
         assert fr.gt_lon == pytest.approx(float(t["lon"]), abs=1e-7)
         assert (fr.width, fr.height) == (4000, 2250)
         assert fr.gsd() == pytest.approx(0.017, rel=0.10)
+        # the XMP gimbal attitude, in mapdb's nadir-relative convention: pitch = gimbal + 90
+        assert fr.pitch_deg == pytest.approx(float(t["gimbal_pitch_deg"]) + 90, abs=1e-6)
+        assert fr.roll_deg == pytest.approx(float(t["gimbal_roll_deg"]), abs=1e-6)
     # DateTimeOriginal (capture time), not DateTime (rewritten by an editor for DJI_0024..29)
     stamps = [fr.timestamp for fr in frames]
     assert stamps[0] == "2016-06-23T16:31:59" and stamps == sorted(set(stamps))

@@ -584,3 +584,26 @@ def test_frames_out_of_time_order_are_localized_in_time_order(line, tmp_path, ca
         res = query(pack, shuffled, tmp_path / "fixes.csv", threads=1, progress=False)
     assert [f.image for f in res.fixes] == [r["image"] for r in rows[:3]]
     assert "not in time order" in caplog.text
+
+
+def test_attitude_conventions_round_trip(scene, tmp_path):
+    """simulate (tilt 12 deg, attitude logged) -> query -> the same attitude and the drone's
+    position: the simulator's, the flight CSV's and the pose's conventions agree."""
+    pack, flight, _ = scene
+    tilted = simulate(flight.parent.parent / "later.tif", tmp_path / "tilted", pattern="random",
+                      n_frames=3, alt_m=100.0, hfov_deg=60.0, size=(320, 240), tilt_deg=12.0,
+                      seed=5)
+    truth = read_rows(tilted)
+    res = query(pack, tilted, tmp_path / "fixes.csv", threads=1, progress=False)
+    ok = [(f, t) for f, t in zip(res.fixes, truth) if f.ok]
+    assert len(ok) >= 2, [(f.status, f.message) for f in res.fixes]
+    for f, t in ok:
+        assert f.position.value == "camera"
+        assert error_m({"lat": f.lat, "lon": f.lon}, t) < MAX_ERR_M
+        # the image centre is where the tilt points, tens of metres from the drone
+        centre = {"lat": f.ground_lat, "lon": f.ground_lon}
+        assert error_m(centre, {"lat": t["center_lat"], "lon": t["center_lon"]}) < MAX_ERR_M
+        assert (f.roll_deg, f.pitch_deg) == pytest.approx(
+            (float(t["roll_deg"]), float(t["pitch_deg"])), abs=1.5)
+        assert yaw_diff(f.yaw_deg, t["yaw_deg"]) < 2.0
+        assert f.alt_m == pytest.approx(100.0, rel=0.03)

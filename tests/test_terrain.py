@@ -101,7 +101,7 @@ def test_a_dem_that_misses_the_pack_is_refused(tmp_path, make_geotiff):
 
     dem = write_dem(tmp_path / "far.tif", origin=(X0 + 5000, Y0 + 80))
     m = make_geotiff(size=(256, 256), res=0.5, origin=(X0, Y0))
-    with pytest.raises(GeorefError, match="covers only 0% of the pack.s tiles"):
+    with pytest.raises(GeorefError, match="covers only 0% of the input area"):
         build([m], tmp_path / "p.h5", tile_px=128, dem=dem, pretrained=False, progress=False)
     assert not list(tmp_path.glob("p.h5*"))
 

@@ -23,6 +23,7 @@ fixes are cached in --workdir and reused when their inputs and settings are unch
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import os
@@ -44,16 +45,21 @@ DEFAULT_OUT = REPO / "benchmarks"
 FULL_FRAMES = 16  # frames per simulated flight in a full run (the paper's flights are longer)
 QUICK_FRAMES = 4
 
-# name -> (short alias for --methods, query conf overrides)
+# name -> (short alias for --methods, query conf overrides). The paper's methods localize every
+# frame alone (`independent`); "mapdb default" is what `mapdb query` does: the same matching
+# with the track filter over the flight.
+IND = {"independent": True}
 METHODS: dict[str, tuple[str, dict]] = {
     "retrieval-only": ("retrieval", {"retrieval_only": True}),  # the retrieved tile's centre
-    "SIFT + RANSAC": ("sift", {"matcher": "sift", "coarse": "none"}),
-    "mapdb w/o SASCM": ("no-sascm", {"coarse": "none"}),
-    "mapdb full (top-1)": ("top1", {"top_k": 1}),
-    "mapdb full (top-k)": ("topk", {}),  # default top_k, candidates re-ranked by verification
-    "mapdb full + LighterGlue": ("lighterglue", {"matcher": "lighterglue"}),
+    "SIFT + RANSAC": ("sift", {"matcher": "sift", "coarse": "none", **IND}),
+    "mapdb w/o SASCM": ("no-sascm", {"coarse": "none", **IND}),
+    "mapdb full (top-1)": ("top1", {"top_k": 1, **IND}),
+    "mapdb full (top-k)": ("topk", IND),  # --independent: the paper's per-frame mode
+    "mapdb default (track)": ("track", {}),  # mapdb query as shipped
+    "mapdb full + LighterGlue": ("lighterglue", {"matcher": "lighterglue", **IND}),
 }
 OPTIONAL_METHODS = {"mapdb full + LighterGlue"}  # run only when their model loads
+TRACK_METHODS = ("mapdb full (top-k)", "mapdb default (track)")  # the pose / track flights
 
 
 # ------------------------------------------------------------------------------------ definitions
@@ -65,6 +71,9 @@ class FlightSpec:
     source: Path  # GeoTIFF to render from, or the folder of photos
     simulate: Optional[dict] = None  # mapdb.simulate.simulate kwargs; None = real photos
     max_frames: Optional[int] = None  # real photos: use at most this many (evenly spaced)
+    methods: Optional[tuple[str, ...]] = None  # run only these (None: every selected method)
+    attitude: bool = True  # False: the logged roll/pitch are withheld from the query
+    dem: Optional[str] = None  # the simulator renders over this benchmark DEM (see DEMS)
 
 
 @dataclass(frozen=True)
@@ -74,6 +83,7 @@ class Benchmark:
     pack_inputs: tuple[Path, ...]
     build: dict = field(default_factory=dict)  # mapdb.build.build kwargs beyond the defaults
     flights: tuple[FlightSpec, ...] = ()
+    dem: Optional[str] = None  # the pack is built with this benchmark DEM (see DEMS)
 
     def missing(self) -> list[Path]:
         paths = list(self.pack_inputs) + [f.source for f in self.flights]
@@ -98,28 +108,63 @@ def _naip_flight(n: int, seed: int) -> dict:
                 hfov_deg=60.0, size=(640, 480), seed=seed, tilt_deg=0.0)
 
 
+def _tilted(flight: dict, tilt: float, noise: float = 0.5, **kw) -> dict:
+    """A flight rendered with roll and pitch drawn in [-tilt, tilt] and logged with noise."""
+    return {**flight, "tilt_deg": tilt, "attitude_noise_deg": noise, **kw}
+
+
 def default_benchmarks(data: Path, frames: Optional[int] = None) -> list[Benchmark]:
     """The suite over `data` (../shared/data). `frames`: frames per flight (None: full run; real
-    photo flights then use every photo)."""
+    photo flights then use every photo). Tilted flights (camera pose) and long ones (the track)
+    run the two mapdb modes only; LONG_FRAMES frames however many `frames` says."""
     n = frames or FULL_FRAMES
+    long_n = LONG_FRAMES if frames is None or frames >= QUICK_FRAMES * 4 else frames * 4
     lev = data / "levir-austin"
     a = tuple(lev / f"test_{i}_A_EPSG4326.tif" for i in range(1, 5))
     b = tuple(lev / f"test_{i}_B_EPSG4326.tif" for i in range(1, 5))
     naip = data / "naip-northdakota"
     nd = {y: naip / f"m_4709963_se_14_1_{y}.tif" for y in ("20090818", "20120731", "20140720")}
     bri = data / "brighton"
+    tm = TRACK_METHODS
+    lev_fixed_wing = _tilted(_levir_flight(b[0], n, 31), 10.0)  # bank / pitch up to 10 deg
+    lev_gimbal = _tilted(_levir_flight(b[1], n, 32), 2.0)  # gimbal wobble up to 2 deg
+    naip_tilt = _tilted(_naip_flight(n, 33), 5.0, alt_m=(1000.0, 1800.0))
     return [
         Benchmark("levir-austin",
                   "pack: LEVIR-CD Austin test_1..4 A (earlier date), 0.5 m/px; flights rendered "
-                  "from the B (later) images, 170-230 m AGL, nadir camera",
+                  "from the B (later) images, 170-230 m AGL: nadir (test_1..4), tilted up to "
+                  "10 deg (fixed wing) and 2 deg (gimbal) with the attitude logged (0.5 deg "
+                  "noise) or withheld, and a long flight for the track",
                   a, {}, tuple(FlightSpec(f"test_{i + 1}", b[i], _levir_flight(b[i], n, i + 1))
-                               for i in range(4))),
+                               for i in range(4)) + (
+                      FlightSpec("tilt10 +att", b[0], lev_fixed_wing, methods=tm),
+                      FlightSpec("tilt10 no att", b[0], lev_fixed_wing, methods=tm,
+                                 attitude=False),
+                      FlightSpec("wobble2 +att", b[1], lev_gimbal, methods=tm),
+                      FlightSpec("wobble2 no att", b[1], lev_gimbal, methods=tm, attitude=False),
+                      FlightSpec(f"long {long_n}", b[2], {**_levir_flight(b[2], long_n, 34),
+                                                          "length_m": 40.0 * (long_n - 1)},
+                                 methods=tm))),
         Benchmark("naip-northdakota",
                   "pack: NAIP 2009-08-18, 5 m/px; flights rendered from 2012-07-31 and "
-                  "2014-07-20, 1000-1400 m AGL, nadir camera",
+                  "2014-07-20, 1000-1400 m AGL nadir, 1000-1800 m tilted up to 5 deg (attitude "
+                  "logged with 0.5 deg noise, or withheld), and a long flight",
                   (nd["20090818"],), {},
                   (FlightSpec("2012", nd["20120731"], _naip_flight(n, 12)),
-                   FlightSpec("2014", nd["20140720"], _naip_flight(n, 14)))),
+                   FlightSpec("2014", nd["20140720"], _naip_flight(n, 14)),
+                   FlightSpec("tilt5 +att", nd["20120731"], naip_tilt, methods=tm),
+                   FlightSpec("tilt5 no att", nd["20120731"], naip_tilt, methods=tm,
+                              attitude=False),
+                   FlightSpec(f"long {long_n}", nd["20140720"],
+                              {**_naip_flight(long_n, 35), "length_m": 120.0 * (long_n - 1)},
+                              methods=tm))),
+        Benchmark("relief",
+                  "pack: LEVIR test_1 A built with a synthetic hilly DEM (60 m of relief); "
+                  "flight: test_1 B rendered over the same DEM (ray-terrain intersection), "
+                  "170-230 m above the ground below, tilt up to 3 deg logged",
+                  (a[0],), {}, (FlightSpec("hills", b[0], {**_tilted(_levir_flight(
+                      b[0], n, 36), 3.0), "length_m": 500.0}, methods=tm, dem="hills"),),
+                  dem="hills"),
         Benchmark("brighton",
                   "pack: the OpenDroneMap orthophoto (default build); flight: the 18 real DJI "
                   "photos, ground truth = their EXIF GPS",
@@ -131,6 +176,39 @@ def default_benchmarks(data: Path, frames: Optional[int] = None) -> list[Benchma
                   a, {}, tuple(FlightSpec(f"test_{i + 1} (A)", a[i], _levir_flight(a[i], n, i + 1))
                                for i in range(4))),
     ]
+
+
+LONG_FRAMES = 100
+# Benchmark DEMs, generated (nothing like them ships in ../shared): name -> (raster it covers,
+# peak-to-peak relief in metres, wavelength in metres)
+DEMS = {"hills": ("levir-austin/test_1_A_EPSG4326.tif", 60.0, 350.0)}
+
+
+def ensure_dem(name: str, data: Path, workdir: Path) -> Path:
+    """A smooth synthetic relief over the named raster's footprint (its CRS, 4x coarser)."""
+    import numpy as np
+    import rasterio
+
+    base, relief, wavelength = DEMS[name]
+    out = workdir / "dem" / f"{name}.tif"
+    if out.is_file():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with rasterio.open(data / base) as src:
+        h, w = src.height // 4, src.width // 4
+        t = src.transform * rasterio.Affine.scale(src.width / w, src.height / h)
+        crs = src.crs
+        res_m = 4 * 0.55  # LEVIR's ~0.55 m pixels, 4x coarser
+    yy, xx = np.mgrid[0:h, 0:w] * res_m
+    k = 2 * np.pi / wavelength
+    z = 200.0 + relief / 2 * (0.6 * np.sin(k * xx) * np.cos(0.8 * k * yy)
+                              + 0.4 * np.sin(0.5 * k * (xx + yy)))
+    tmp = out.with_name(out.name + ".tmp.tif")
+    with rasterio.open(tmp, "w", driver="GTiff", height=h, width=w, count=1, dtype="float32",
+                       crs=crs, transform=t) as dst:
+        dst.write(z.astype(np.float32), 1)
+    tmp.replace(out)
+    return out
 
 
 # ------------------------------------------------------------------------------------ caching
@@ -174,11 +252,12 @@ def _slug(text: str) -> str:
 
 
 def ensure_pack(bench: Benchmark, workdir: Path, threads: Optional[int], device: str,
-                log: Callable[[str], None]) -> Path:
+                log: Callable[[str], None], data: Path = DEFAULT_DATA) -> Path:
     """The benchmark's pack, built unless a pack of the same inputs and settings is cached."""
     from mapdb.build import build
 
-    key = _key({"inputs": list(bench.pack_inputs), "build": bench.build,
+    extra = {"dem": ensure_dem(bench.dem, data, workdir)} if bench.dem else {}
+    key = _key({"inputs": list(bench.pack_inputs), "build": {**bench.build, **extra},
                 "code": _code_hash(PACK_CODE)})
     pack = workdir / "packs" / f"{_slug(Path(bench.pack_inputs[0]).stem)}-{key}.h5"
     if pack.is_file():
@@ -187,25 +266,26 @@ def ensure_pack(bench: Benchmark, workdir: Path, threads: Optional[int], device:
     pack.parent.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
     build(list(bench.pack_inputs), pack, overwrite=True, threads=threads, device=device,
-          progress=False, **bench.build)
+          progress=False, **bench.build, **extra)
     log(f"  pack {pack} built in {time.perf_counter() - t:.0f} s")
     return pack
 
 
-def ensure_flight(spec: FlightSpec, workdir: Path, log: Callable[[str], None]) -> Path:
+def ensure_flight(spec: FlightSpec, workdir: Path, log: Callable[[str], None],
+                  data: Path = DEFAULT_DATA) -> Path:
     """The flight (CSV or photo folder), rendered unless the same rendering is cached."""
     from mapdb.simulate import simulate
 
     if spec.simulate is None:
         return spec.source
-    key = _key({"source": spec.source, "simulate": spec.simulate,
-                "code": _code_hash(FLIGHT_CODE)})
+    sim = {**spec.simulate, **({"dem": ensure_dem(spec.dem, data, workdir)} if spec.dem else {})}
+    key = _key({"source": spec.source, "simulate": sim, "code": _code_hash(FLIGHT_CODE)})
     out = workdir / "flights" / f"{_slug(spec.source.stem)}-{key}"
     csv_path = out / "flight.csv"
     done = out / ".complete"  # written last: a rendering interrupted half-way is redone
     if done.is_file() and csv_path.is_file():
         return csv_path
-    csv_path = simulate(spec.source, out, overwrite=True, **spec.simulate)
+    csv_path = simulate(spec.source, out, overwrite=True, **sim)
     done.write_text("ok\n")
     log(f"  flight {spec.name}: rendered {csv_path}")
     return csv_path
@@ -223,18 +303,57 @@ def select_frames(frames: list, max_frames: Optional[int]) -> list:
 
 # ------------------------------------------------------------------------------------ running
 def score(fixes_csv: Path, flight: Path, names: Optional[set] = None) -> dict:
-    """mapdb.evaluate metrics of one flight's fixes; `names`: only these frames have truth (a
-    subset of the flight was run), so the frames left out do not count as missing."""
+    """mapdb.evaluate metrics of one flight's fixes, the camera's position (lat/lon) scored
+    against the truth (the drone), plus `centre`: the same fixes' image-centre ground points
+    (what the paper reports) against the same truth, and `pose`: height and attitude errors
+    where the flight logs the truth. `names`: only these frames have truth (a subset of the
+    flight was run), so the frames left out do not count as missing."""
     from mapdb import evaluate
 
-    if names is None:
-        return evaluate.evaluate_files(fixes_csv, [flight])
-    truth = {k: v for k, v in evaluate.ground_truth(flight).items() if k in names}
+    truth = evaluate.ground_truth(flight)
+    if names is not None:
+        truth = {k: v for k, v in truth.items() if k in names}
     rows = evaluate.read_fixes(fixes_csv)
     per_frame = evaluate.frame_errors(rows, truth)
     m = evaluate.metrics(per_frame, rows)
+    centre = evaluate.metrics(evaluate.frame_errors(rows, truth, position="centre"), rows)
+    m["centre"] = {k: centre.get(k) for k in ("sr_all", "median_m", "p90_m", "n_drift",
+                                                "n_fixed")}
+    m["pose"] = pose_errors(rows, flight)
     m.update(fixes=str(fixes_csv), flights=[str(flight)], frames=per_frame)
     return m
+
+
+def pose_errors(rows: list[dict], flight: Path) -> Optional[dict]:
+    """Median height error (fraction of the true height above ground) and attitude error
+    (degrees, roll and pitch) of the ok fixes with a solved pose, and the frames' median GSD;
+    None for flights without that truth (real photos)."""
+    import csv as _csv
+
+    import numpy as np
+
+    if not Path(flight).is_file():
+        return None
+    truth = {r["image"]: r for r in _csv.DictReader(open(flight, newline=""))}
+    alt, att, gsd = [], [], []
+    for r in rows:
+        t = truth.get(str(r.get("image")))
+        if t is None or r.get("status") != "ok" or r.get("alt_m") is None:
+            continue
+        if t.get("alt_agl_m"):
+            alt.append(abs(r["alt_m"] / float(t["alt_agl_m"]) - 1))
+        roll_t = t.get("true_roll_deg") or t.get("roll_deg")
+        pitch_t = t.get("true_pitch_deg") or t.get("pitch_deg")
+        if roll_t and pitch_t and r.get("roll_deg") is not None:
+            att.append(float(np.hypot(r["roll_deg"] - float(roll_t),
+                                      r["pitch_deg"] - float(pitch_t))))
+        if t.get("gsd_m"):
+            gsd.append(float(t["gsd_m"]))
+    if not alt:
+        return None
+    return {"alt_err_median": float(np.median(alt)), "n": len(alt),
+            "att_err_median_deg": float(np.median(att)) if att else None,
+            "gsd_median_m": float(np.median(gsd)) if gsd else None}
 
 
 def method_available(name: str, device: str) -> Optional[str]:
@@ -266,6 +385,8 @@ def run_method(pack: Path, flights: dict[str, tuple[Path, list, Optional[set]]],
     load_s = time.perf_counter() - t0
     per, n, loc_s = {}, 0, 0.0
     for col, (flight, frames, subset) in flights.items():
+        if not frames:
+            continue
         t = time.perf_counter()
         loc.new_flight()
         fixes = [loc.localize(fr) for fr in frames]
@@ -287,16 +408,19 @@ def _read(flight: Path) -> list:
 
 def run_benchmark(bench: Benchmark, methods: Sequence[str], workdir: Path, *,
                   threads: Optional[int] = None, device: str = "cpu",
-                  log: Callable[[str], None] = print) -> dict:
+                  log: Callable[[str], None] = print, data: Path = DEFAULT_DATA) -> dict:
     """Pack, flights and every method of one benchmark; a failing method is recorded, not raised."""
     log(f"[{bench.name}] {bench.description}")
     bdir = workdir / bench.name
-    pack = ensure_pack(bench, workdir, threads, device, log)
+    by_name = {f.name: f for f in bench.flights}
+    pack = ensure_pack(bench, workdir, threads, device, log, data)
     flights: dict[str, tuple[Path, list, Optional[set]]] = {}
     flight_info: dict[str, dict] = {}
     for spec in bench.flights:
-        path = ensure_flight(spec, workdir, log)
+        path = ensure_flight(spec, workdir, log, data)
         every = _read(path)
+        if not spec.attitude:  # the log withholds the camera's attitude
+            every = [dataclasses.replace(f, roll_deg=None, pitch_deg=None) for f in every]
         frames = select_frames(every, spec.max_frames)
         subset = {f.name for f in frames} if len(frames) < len(every) else None
         flights[spec.name] = (path, frames, subset)
@@ -311,8 +435,12 @@ def run_benchmark(bench: Benchmark, methods: Sequence[str], workdir: Path, *,
                   flights=flight_info, methods={}, errors={})
     for name in methods:
         _, conf = METHODS[name]
+        mine = {c: v for c, v in flights.items()
+                if by_name[c].methods is None or name in by_name[c].methods}
+        if not mine:
+            continue
         try:
-            r = run_method(pack, flights, conf, bdir / "fixes" / _slug(name), device=device)
+            r = run_method(pack, mine, conf, bdir / "fixes" / _slug(name), device=device)
         except Exception as exc:  # keep the other methods' results; the report says what failed
             log(f"  {name}: FAILED {type(exc).__name__}: {exc}")
             traceback.print_exc(file=sys.stderr)
@@ -394,6 +522,7 @@ def render_markdown(report: dict) -> str:
             lines.append(f"- {name}: FAILED ({err})")
         if b.get("errors"):
             lines.append("")
+        lines += _pose_section(b) + _track_section(b) + _calibration_section(b)
         for name, r in b["methods"].items():
             speed_rows.setdefault(name, {})[bname] = r
     if speed_rows:
@@ -412,6 +541,108 @@ def render_markdown(report: dict) -> str:
     return "\n".join(lines)
 
 
+def _m(v, fmt=".2f") -> str:
+    return "-" if v is None else f"{v:{fmt}}"
+
+
+def _pose_section(b: dict) -> list[str]:
+    """Camera position vs image centre, both scored against the drone, for mapdb's default."""
+    r = b["methods"].get("mapdb default (track)")
+    if not r:
+        return []
+    out = ["Camera position (`position=camera`, lat/lon) vs image centre (`position=centre`, "
+           "ground_lat/lon) of the same fixes, both against the drone's true position "
+           "(mapdb default):", "",
+           "| flight | camera SR@25 / median / p90 (m) | centre SR@25 / median / p90 (m) | "
+           "median / GSD | height err | attitude err |", "|---|---|---|---|---|---|"]
+    for col, m in r["per_flight"].items():
+        c, pz = m.get("centre") or {}, m.get("pose") or {}
+        gsd = pz.get("gsd_median_m")
+        ratio = m["median_m"] / gsd if gsd and m.get("median_m") is not None else None
+        out.append(f"| {col} | {_m(m.get('sr_all'))} / {_m(m.get('median_m'), '.1f')} / "
+                   f"{_m(m.get('p90_m'), '.1f')} | {_m(c.get('sr_all'))} / "
+                   f"{_m(c.get('median_m'), '.1f')} / {_m(c.get('p90_m'), '.1f')} | "
+                   f"{_m(ratio, '.1f')} | {_m(pz.get('alt_err_median'), '.1%')} | "
+                   f"{_m(pz.get('att_err_median_deg'), '.1f')} deg |")
+    return out + [""]
+
+
+def _track_section(b: dict) -> list[str]:
+    """Default (track) vs --independent: success over all frames and false fixes (> 50 m)."""
+    d, i = b["methods"].get("mapdb default (track)"), b["methods"].get("mapdb full (top-k)")
+    if not d or not i:
+        return []
+    out = ["Track (default) vs `--independent`: SR_all and false fixes (ok fixes > 50 m off):",
+           "", "| flight | default SR_all | default false | independent SR_all | "
+           "independent false |", "|---|---|---|---|---|"]
+    for col, m in d["per_flight"].items():
+        mi = i["per_flight"].get(col, {})
+        out.append(f"| {col} | {_m(m.get('sr_all'))} | {m.get('n_drift', '-')} | "
+                   f"{_m(mi.get('sr_all'))} | {mi.get('n_drift', '-')} |")
+    return out + [""]
+
+
+def _calibration_section(b: dict) -> list[str]:
+    """Are the uncertainties honest? 95 % ellipse coverage and confidence reliability, pooled
+    over the benchmark's flights, for mapdb's default."""
+    from mapdb.evaluate import calibration
+
+    r = b["methods"].get("mapdb default (track)")
+    if not r:
+        return []
+    frames = [f for m in r["per_flight"].values() for f in m.get("frames", [])]
+    cal = calibration(frames)
+    if not cal:
+        return []
+    out = [f"Calibration (mapdb default, {len(frames)} frames): fixes inside their own 95 % "
+           f"ellipse {_m(cal.get('inside_95'))} (of {cal.get('n_cov')}); confidence Brier "
+           f"score {_m(cal.get('brier'), '.3f')} over {cal.get('n_conf', 0)} fixes.", ""]
+    if cal.get("reliability"):
+        out += ["| confidence bin | fixes | mean predicted | observed within 25 m |",
+                "|---|---|---|---|"]
+        out += [f"| {x['lo']:.1f}-{x['hi']:.1f} | {x['n']} | {x['predicted']:.2f} | "
+                f"{x['observed']:.2f} |" for x in cal["reliability"]]
+        out.append("")
+    return out
+
+
+def plot_reliability(report: dict, out_dir: Path) -> Optional[Path]:
+    """benchmarks/reliability.png: confidence reliability per benchmark (predicted vs observed)."""
+    from mapdb.evaluate import calibration
+
+    curves = {}
+    for bname, b in report["benchmarks"].items():
+        r = b["methods"].get("mapdb default (track)")
+        if r:
+            cal = calibration([f for m in r["per_flight"].values() for f in m.get("frames", [])])
+            if cal and cal.get("reliability"):
+                curves[bname] = cal["reliability"]
+    if not curves:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    ax.plot([0, 1], [0, 1], "k--", lw=1, label="perfectly calibrated")
+    for name, rel in curves.items():
+        ax.plot([x["predicted"] for x in rel], [x["observed"] for x in rel], "o-",
+                label=f"{name} ({sum(x['n'] for x in rel)} fixes)")
+    ax.set_xlabel("predicted P(error < 25 m) (confidence, binned)")
+    ax.set_ylabel("observed fraction within 25 m")
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(0, 1.02)
+    ax.set_title("Fix confidence reliability (mapdb default)")
+    ax.legend(loc="lower right", fontsize=8)
+    ax.grid(alpha=0.3)
+    path = out_dir / "reliability.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def write_report(report: dict, out_dir: Path) -> tuple[Path, Path]:
     """results.json (everything, per-frame records included) and results.md (the tables)."""
     from mapdb.evaluate import to_jsonable
@@ -423,6 +654,7 @@ def write_report(report: dict, out_dir: Path) -> tuple[Path, Path]:
         tmp = path.with_name(path.name + ".tmp")
         tmp.write_text(text)
         tmp.replace(path)
+    plot_reliability(report, out_dir)
     return md, js
 
 
@@ -443,7 +675,7 @@ def resolve_methods(text: Optional[str]) -> list[str]:
 def run_suite(benchmarks: Sequence[Benchmark], methods: Sequence[str], workdir: Path,
               out_dir: Path, *, command: str, frames: int, quick: bool,
               threads: Optional[int] = None, device: str = "cpu",
-              log: Callable[[str], None] = print) -> dict:
+              log: Callable[[str], None] = print, data: Path = DEFAULT_DATA) -> dict:
     """Every benchmark x method; writes results.md / results.json to out_dir; returns the report."""
     from mapdb import extract
 
@@ -469,7 +701,8 @@ def run_suite(benchmarks: Sequence[Benchmark], methods: Sequence[str], workdir: 
             skipped.append(msg)
             continue
         report["benchmarks"][bench.name] = run_benchmark(bench, runnable, workdir,
-                                                         threads=threads, device=device, log=log)
+                                                         threads=threads, device=device, log=log,
+                                                         data=data)
     report["meta"] = dict(command=command, date=started, wall_s=round(time.perf_counter() - t0, 1),
                           frames=frames, quick=quick, methods=list(runnable), workdir=str(workdir),
                           machine=machine, method_conf={n: METHODS[n][1] for n in runnable})
@@ -486,7 +719,7 @@ def main(argv: Optional[list[str]] = None) -> dict:
                     help=f"frames per flight (default {FULL_FRAMES}; real photos: all)")
     ap.add_argument("--methods", default=None, help="comma-separated names or aliases: "
                     + ", ".join(a for a, _ in METHODS.values()))
-    ap.add_argument("--benchmarks", default=None, help="comma-separated: levir-austin, "
+    ap.add_argument("--benchmarks", default=None, help="comma-separated: levir-austin, relief, "
                     "naip-northdakota, brighton, same-date (default all)")
     ap.add_argument("--workdir", type=Path, default=DEFAULT_WORKDIR,
                     help="packs, flights and fixes (cached and reused)")
@@ -515,7 +748,7 @@ def main(argv: Optional[list[str]] = None) -> dict:
     command = "python tools/benchmark.py " + " ".join(shlex.quote(a) for a in argv_used)
     return run_suite(benches, methods, args.workdir, args.out, command=command.strip(),
                      frames=frames or FULL_FRAMES, quick=args.quick, threads=args.threads,
-                     device=args.device, log=log)
+                     device=args.device, log=log, data=args.data)
 
 
 if __name__ == "__main__":

@@ -227,8 +227,18 @@ class Localizer:
             return Fix(frame.name, d.status, inliers=0 if top is None else top.inliers,
                        score=0.0 if top is None else round(top.score, 3),
                        tile=-1 if top is None else top.tile, message=d.message)
+        self.last_decision = d  # what decided this frame (calibration tools read it)
         fix = self._fix(shot, d.best, timer)
+        fix.confidence = self._confidence(d)
         return self._gate(frame, fix, pred)
+
+    @staticmethod
+    def _confidence(d) -> Optional[float]:
+        from mapdb.query.confidence import confidence
+
+        ratio = d.rival.evidence / max(d.best.evidence, 1e-9) if d.rival is not None else 0.0
+        p = confidence(d.best.inliers, ratio, d.best.factor > 1)
+        return None if p is None else round(p, 4)
 
     def _search(self, shot: Shot, plans: list[ScalePlan], decoded: float, timer: Timer,
                 near: Optional[np.ndarray] = None, yaw: Optional[float] = None):
