@@ -99,8 +99,10 @@ def main(verbose: int, quiet: int) -> None:
 @click.option("--preset", default="xfeat", show_default=True, help="Model preset (see `mapdb weights`).")
 @click.option("--weights", type=click.Path(path_type=Path), default=None,
               help="Backbone weights file for presets whose weights the user supplies (DINOv2).")
-@click.option("--index", "index_kind", type=click.Choice(["auto", "flat", "ivfpq"]), default="auto",
-              show_default=True, help="FAISS index: exact inner product, or IVF-PQ for large packs.")
+@click.option("--index", "index_kind",
+              type=click.Choice(["auto", "flat", "ivfflat", "ivfpq", "ivfpq-rerank", "hnsw"]),
+              default="auto", show_default=True,
+              help="FAISS index (auto: exact below 100k tiles, IVF-flat above; see mapdb/index.py).")
 @click.option("--batch-size", type=int, default=8, show_default=True)
 @threads_opt
 @device_opt

@@ -446,7 +446,8 @@ class Pack:
         self.n = int(self._f[COLUMNS["transform"][0]].shape[0])
         self.tile_px = int(self.manifest["tile_px"])
         self.levels: list[float] = [float(g) for g in self.manifest["levels"]]
-        self._cache: dict[str, np.ndarray] = {}
+        self._cache: dict[str, np.ndarray] = {}  # whole columns, read on first use
+        self._handles: dict[str, h5py.Dataset] = {}  # open datasets keep their chunk cache
         self._index = None
 
     def _check(self) -> dict:
@@ -481,6 +482,7 @@ class Pack:
 
     # -- lifecycle -----------------------------------------------------------------------------
     def close(self) -> None:
+        self._handles.clear()
         if self._f.id.valid:
             self._f.close()
 
@@ -500,13 +502,17 @@ class Pack:
     def _read(self, name: str, sel: Any = ()) -> np.ndarray:
         """`dataset[sel]`, with a damaged chunk reported as a PackError naming the dataset."""
         try:
-            return self._f[name][sel]
+            ds = self._handles.get(name)
+            if ds is None:
+                ds = self._handles[name] = self._f[name]
+            return ds[sel]
         except OSError as exc:
             raise PackError(f"{self.path}: cannot read /{name} ({exc}); the pack is corrupt, "
                             f"check it with `mapdb verify {self.path}` and rebuild it") from None
 
     def _column(self, key: str) -> np.ndarray:
-        """A whole per-tile column, read once and cached read-only."""
+        """A whole per-tile column, read on first use and cached read-only (nothing is read at
+        open: a pack of millions of tiles opens in milliseconds)."""
         if key not in self._cache:
             name = COLUMNS[key][0] if key in COLUMNS else key
             arr = np.asarray(self._read(name))
@@ -567,14 +573,21 @@ class Pack:
             raise IndexError(f"tile {i} out of range 0..{self.n - 1} in {self.path}")
         return i
 
+    def _cell(self, key: str, i: int) -> np.ndarray:
+        """Row `i` of a per-tile column: from the column when it is already cached, else one row
+        from the file (a query touches a few tiles of a pack that may hold millions)."""
+        col = self._cache.get(key)
+        return col[i] if col is not None else self._read(COLUMNS[key][0], i)
+
     def spec(self, i: int) -> TileSpec:
         """Where tile `i` sits (no pixels)."""
         i = self._row(i)
-        level = int(self.levels_col()[i])
-        row, col = (int(v) for v in self.grid()[i])
-        return TileSpec(index=i, level=level, gsd=self.levels[level], source=int(self.sources()[i]),
-                        grid_row=row, grid_col=col, size=self.tile_px,
-                        transform=Affine(*(float(v) for v in self.transforms()[i])))
+        level = int(self._cell("level", i))
+        row, col = (int(v) for v in self._cell("grid", i))
+        return TileSpec(index=i, level=level, gsd=self.levels[level],
+                        source=int(self._cell("source", i)), grid_row=row, grid_col=col,
+                        size=self.tile_px,
+                        transform=Affine(*(float(v) for v in self._cell("transform", i))))
 
     def jpeg(self, i: int) -> bytes:
         """The stored JPEG file of tile `i`."""
@@ -627,7 +640,7 @@ class Pack:
 
 # -- verify / info -----------------------------------------------------------------------------
 VERIFY_SAMPLE = 256  # descriptors self-queried against the index
-IVFPQ_SELF_RECALL = 0.8  # fraction of samples that must find themselves in their IVF-PQ top-10
+IVFPQ_SELF_RECALL = 0.8  # fraction of samples that must find themselves in an approximate top-10
 
 
 def verify(path: Path) -> list[str]:

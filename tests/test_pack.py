@@ -187,7 +187,7 @@ def test_manifest_matches_json_schema(built):
     assert tuple(schema["required"]) == pk.REQUIRED_MANIFEST_KEYS
     assert set(schema["properties"]["checksums"]["required"]) == set(pk.DATASETS)
     broken = json.loads(json.dumps(manifest))
-    broken["index"]["kind"] = "hnsw"
+    broken["index"]["kind"] = "lsh"
     del broken["crs_wkt"]
     assert len(list(validator.iter_errors(broken))) == 2
 
@@ -492,3 +492,77 @@ def test_finalized_but_not_renamed_partial_resumes(tmp_path, built, batches):
     finish(w)
     with Pack(part) as a, Pack(built) as b:
         assert a.manifest["checksums"] == b.manifest["checksums"]
+
+
+def test_open_reads_no_column_and_spec_reads_single_rows(built, batches):
+    rows = concat(batches)
+    with Pack(built) as p:
+        assert p._cache == {}  # opening reads attributes and shapes only
+        for i in (0, 7, 11):
+            s = p.spec(i)
+            assert s.level == rows["level"][i] and s.source == rows["source"][i]
+            assert (s.grid_row, s.grid_col) == tuple(rows["grid"][i])
+            assert tuple(s.transform)[:6] == tuple(rows["transform"][i])
+        assert p._cache == {}  # ... and so does spec(i): a few rows of a big pack, not columns
+        np.testing.assert_array_equal(p.levels_col(), rows["level"])
+        assert p.spec(7) == Pack(built).spec(7)  # from the cached column, the same record
+
+
+@pytest.mark.parametrize("kind", ["ivfflat", "ivfpq-rerank", "hnsw"])
+def test_new_index_kinds_make_packs_that_verify(tmp_path, kind):
+    part = tmp_path / "k.h5.partial"
+    w = open_writer(part)
+    w.append(make_batch(0, 1100))
+    idx = faiss_index.build_index(w.read_global(), kind)
+    w.finalize({"created": "2024-05-01T12:00:00Z",
+                "counts": {"tiles": 1100, "candidates": 2200, "skipped_invalid": 1100}},
+               faiss_index.serialize(idx), faiss_index.index_kind(idx))
+    assert verify(part) == []
+    with Pack(part) as p:
+        assert p.manifest["index"] == {"kind": kind, "ntotal": 1100}
+        assert faiss_index.index_kind(p.index()) == kind
+        jsonschema = pytest.importorskip("jsonschema")
+        jsonschema.validate(p.manifest, json.loads(SCHEMA.read_text()))
+
+
+@pytest.fixture
+def big_tool():
+    import importlib.util
+
+    tool = Path(__file__).resolve().parents[1] / "tools" / "make_big_pack.py"
+    spec = importlib.util.spec_from_file_location("mapdb_make_big_pack", tool)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_make_big_pack_copies_the_source_then_adds_distractors(tmp_path, built, big_tool):
+    part = tmp_path / "donor.h5.partial"
+    w = open_writer(part, fp="donor")
+    w.append(make_batch(0, 6, seed=9))
+    finish(w)
+    donor = tmp_path / "donor.h5"
+    os.replace(part, donor)
+    out = big_tool.make(built, tmp_path / "big.h5", 40, [donor], seed=3, kind="flat")
+    assert verify(out) == []
+    with Pack(out) as b, Pack(built) as s, Pack(donor) as d:
+        n = s.n
+        assert b.n == 40 and b.manifest["counts"]["tiles"] == 40
+        for col in ("transform", "level", "grid", "global", "candidate"):
+            np.testing.assert_array_equal(b._column(col)[:n], s._column(col))
+        assert all(b.jpeg(i) == s.jpeg(i) for i in range(n))
+        k = np.arange(40 - n)
+        assert all(b.jpeg(n + j) == d.jpeg(j % d.n) for j in k)
+        np.testing.assert_array_equal(b.dense(n + k), d.dense(k % d.n))
+        cos = np.einsum("ij,ij->i", b.global_desc()[n:], d.global_desc()[k % d.n])
+        assert abs(cos.mean() - big_tool.JITTER_COS) < 0.002 and cos.max() < 1 - 1e-4
+        assert (b.levels_col()[n:] == 0).all() and np.all(np.diff(b.candidates()) > 0)
+        left = b.bounds()[n:, 0]
+        assert left.min() >= s.bounds()[:, 2].max() + big_tool.EAST_GAP_M - 32
+        assert len({tuple(g) for g in b.grid()[n:]}) == 40 - n  # one lattice cell each
+        assert b.manifest["inputs"] == s.manifest["inputs"] + d.manifest["inputs"]
+        assert (b.sources()[n:] == len(s.manifest["inputs"])).all()
+        checksums = b.manifest["checksums"]
+    again = big_tool.make(built, tmp_path / "again.h5", 40, [donor], seed=3, kind="flat")
+    with Pack(again) as a:
+        assert a.manifest["checksums"] == checksums
