@@ -42,10 +42,11 @@ IVF_MIN_TRAIN = 1024  # fewer vectors than this cannot train an IVF index well: 
 TRAIN_SEED = 1234  # k-means seed of both the coarse quantizer and the product quantizer
 POINTS_PER_CENTROID = 39  # faiss' own lower bound for a well-posed k-means
 TRAIN_POINTS_PER_LIST = 64  # the coarse quantizer trains on at most this many rows per list
+TRAIN_ITERATIONS = 10  # ... for 10 k-means rounds: recall@10 at 1M as with 25 rounds on 4000 lists
 MAX_PQ_BITS = 8
 MAX_SUBQUANTIZERS = 64
 IVFFLAT_PROBE_FRACTION = 32  # ivfflat scans nlist / 32 lists (>= 16): recall@10 ~0.99 at 1M
-RERANK_K_FACTOR = 64  # ivfpq-rerank re-ranks k x 64 PQ candidates with the exact vectors
+RERANK_K_FACTOR = 128  # ivfpq-rerank re-ranks k x 128 PQ candidates with the exact vectors
 RERANK_SUB_DIMS = 2  # ... coded with 2-dim PQ sub-vectors (64 bytes for 128-d)
 HNSW_M = 32  # links per HNSW node
 HNSW_EF_CONSTRUCTION = 40
@@ -134,6 +135,7 @@ def _build_ivf(desc: np.ndarray, kind: str) -> faiss.Index:
     quantizer.this.disown()  # the IVF index owns and frees its quantizer
     index.cp.seed = TRAIN_SEED
     index.cp.spherical = True  # centroids of unit vectors are compared by inner product
+    index.cp.niter = TRAIN_ITERATIONS
     rows = np.unique(np.linspace(0, n - 1, p["train"]).round().astype(np.int64))
     logger.info("training %s over %d of %d x %d descriptors: %s", kind, len(rows), n, d, p)
     index.train(desc[rows])

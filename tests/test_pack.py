@@ -536,7 +536,8 @@ def big_tool():
     return mod
 
 
-def test_make_big_pack_copies_the_source_then_adds_distractors(tmp_path, built, big_tool):
+def test_make_big_pack_copies_the_source_then_adds_distractors(tmp_path, built, big_tool,
+                                                              monkeypatch, caplog):
     part = tmp_path / "donor.h5.partial"
     w = open_writer(part, fp="donor")
     w.append(make_batch(0, 6, seed=9))
@@ -563,6 +564,22 @@ def test_make_big_pack_copies_the_source_then_adds_distractors(tmp_path, built, 
         assert b.manifest["inputs"] == s.manifest["inputs"] + d.manifest["inputs"]
         assert (b.sources()[n:] == len(s.manifest["inputs"])).all()
         checksums = b.manifest["checksums"]
-    again = big_tool.make(built, tmp_path / "again.h5", 40, [donor], seed=3, kind="flat")
+    # interrupted after two batches, the same command resumes to the same bytes
+    monkeypatch.setattr(big_tool, "BATCH", 8)
+    real_append, calls = PackWriter.append, []
+
+    def dying_append(self, batch):
+        calls.append(len(batch["jpeg"]))
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        real_append(self, batch)
+
+    monkeypatch.setattr(PackWriter, "append", dying_append)
+    with pytest.raises(KeyboardInterrupt):
+        big_tool.make(built, tmp_path / "again.h5", 40, [donor], seed=3, kind="flat")
+    monkeypatch.setattr(PackWriter, "append", real_append)
+    with caplog.at_level(logging.INFO, logger="mapdb.pack"):
+        again = big_tool.make(built, tmp_path / "again.h5", 40, [donor], seed=3, kind="flat")
+    assert "at row 16" in caplog.text  # resumed after the two committed batches
     with Pack(again) as a:
         assert a.manifest["checksums"] == checksums

@@ -14,10 +14,11 @@ vectors are a poor proxy: real descriptors are concentrated (pairwise cosine 0.9
 low effective dimension, which is what makes their neighbours hard to tell apart. The tool prints
 the statistics of both sets to show how close the synthetic set is.
 
-`packs`: for each pack in a fresh process (file pages dropped from the page cache first): open
-time, index load, resident memory after opening and at the end of the flight, and per-frame query
-time of `mapdb.query.Localizer` over FLIGHT (the first frame untimed, as tools/bench_query.py). The
-packs alternate for `--rounds` rounds, so that load from other processes hits both alike.
+`packs`: each pack served by its own fresh process (its file pages dropped from the page cache
+first): open time, index load, resident memory after opening and at the end, and per-frame wall
+and CPU time of `mapdb.query.Localizer` over FLIGHT (the first frame untimed, as
+tools/bench_query.py), `--rounds` times over. The two processes localize the same frame one after
+the other, in alternating order, so that load from other processes falls on both alike.
 
 Markdown tables go to stdout, everything to `--json`.
 """
@@ -35,12 +36,13 @@ from pathlib import Path
 import numpy as np
 
 K = 10  # recall@K
+K_QUERY = 64  # what mapdb query asks for: 2 x rerank_m (32) per pack level
 MIXTURE = 32  # Gaussian components fitted to the real descriptors
 SHRINK = 128  # pseudo-count pulling each component's covariance towards the pooled one
 SWEEP = {  # kind -> (setting, values); the build default is added when missing
     "ivfflat": ("nprobe", (16, 32, 64, 256)),
     "ivfpq": ("nprobe", ()),
-    "ivfpq-rerank": ("k_factor", (8, 16, 256)),
+    "ivfpq-rerank": ("k_factor", (16, 64, 256)),
     "hnsw": ("efSearch", (64, 128, 512)),
 }
 
@@ -168,10 +170,12 @@ def bench_kind(kind: str, db: np.ndarray, queries: np.ndarray, truth: np.ndarray
         q = queries if kind != "flat" or len(db) <= 100_000 else queries[:50]
         ms, ids = time_queries(index, q, K, passes)
         ms_raw, _ = time_queries(index, q, K, passes, raw=True)
-        rows.append({"kind": kind, "n": len(db), "setting": f"{name}={value}" if name else "exact",
+        ms_query, _ = time_queries(index, q, K_QUERY, passes)
+        rows.append({"kind": kind, "n": len(db), "setting": f"{name}={value:g}" if name else "exact",
                      "default": value == default, "build_s": round(build_s, 1),
                      "index_mb": round(size_mb, 1), "ms": round(ms, 3),
-                     "ms_raw_faiss": round(ms_raw, 3), f"recall@{K}": round(recall(ids, truth), 3),
+                     "ms_raw_faiss": round(ms_raw, 3),
+                     f"ms_k{K_QUERY}": round(ms_query, 3), f"recall@{K}": round(recall(ids, truth), 3),
                      "queries": len(q)})
         log(json.dumps(rows[-1]))
     if name:
@@ -222,12 +226,12 @@ def descriptor_table(res: dict) -> str:
     import faiss
 
     lines = [f"| N | kind | search setting | build s | index MB | ms/query | ms/query, raw faiss "
-             f"({faiss.omp_get_max_threads()} threads) | recall@{K} |",
-             "|---|---|---|---|---|---|---|---|"]
+             f"({faiss.omp_get_max_threads()} threads) | ms/query, k={K_QUERY} | recall@{K} |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         mark = " (default)" if r["default"] and r["setting"] != "exact" else ""
         lines.append(f"| {r['n']:,} | {r['kind']} | {r['setting']}{mark} | {r['build_s']} | "
-                     f"{r['index_mb']} | {r['ms']} | {r['ms_raw_faiss']} | "
+                     f"{r['index_mb']} | {r['ms']} | {r['ms_raw_faiss']} | {r[f'ms_k{K_QUERY}']} | "
                      f"{r[f'recall@{K}']:.3f} |")
     return "\n".join(lines)
 
@@ -261,8 +265,10 @@ def _open_times(pack: Path) -> tuple[int, float, float]:
         return p.n, open_ms, 1000 * (time.perf_counter() - t)
 
 
-def pack_child(pack: Path, flight: Path, threads: int) -> dict:
-    """Runs in a fresh process: open, load, localize the flight; times and memory."""
+def pack_child(pack: Path, flight: Path, threads: int) -> None:
+    """A fresh process serving one pack: opens it, prints a JSON line (open / index / init times,
+    RSS), then per stdin line `i` localizes frame i and prints its wall and CPU ms; `new` starts
+    the flight over, `end` prints the final and peak RSS and exits."""
     from mapdb import extract, flightlog
     from mapdb.query import Localizer
 
@@ -274,46 +280,94 @@ def pack_child(pack: Path, flight: Path, threads: int) -> dict:
     t = time.perf_counter()
     loc = Localizer(pack, conf={})
     init_s = time.perf_counter() - t
-    rss_open = _rss_mb()
-    loc.localize(frames[0])  # warm-up: lazy model state, first tiles
-    fixes = [loc.localize(fr) for fr in frames[1:]]
-    return {"pack": str(pack), "tiles": n, "open_ms": round(open_ms, 1),
+    _reply({"pack": str(pack), "tiles": n, "open_ms": round(open_ms, 1),
             "index_load_ms": round(index_ms, 1), "localizer_init_s": round(init_s, 2),
-            "rss_before_mb": round(rss0), "rss_after_init_mb": round(rss_open),
-            "rss_end_mb": round(_rss_mb()), "rss_peak_mb": round(_rss_mb("VmHWM")),
-            "frame_ms": [f.ms_total for f in fixes],
-            "stage_ms": {s: round(float(np.mean([f.ms.get(s, 0.0) for f in fixes])), 1)
-                         for s in sorted({s for f in fixes for s in f.ms})},
-            "fixes": [[f.status, f.tile, f.x, f.y] for f in fixes]}
+            "rss_before_mb": round(rss0), "rss_after_init_mb": round(_rss_mb())})
+    for line in sys.stdin:
+        cmd = line.strip()
+        if cmd == "end":
+            break
+        if cmd == "new":
+            loc.new_flight()
+            _reply({})
+            continue
+        c = time.process_time()
+        fix = loc.localize(frames[int(cmd)])
+        _reply({"ms": fix.ms_total, "cpu_ms": round(1000 * (time.process_time() - c), 1),
+                "stage_ms": fix.ms, "fix": [fix.status, fix.tile, fix.x, fix.y]})
+    _reply({"rss_end_mb": round(_rss_mb()), "rss_peak_mb": round(_rss_mb("VmHWM"))})
+
+
+def _reply(obj: dict) -> None:
+    print(json.dumps(obj), flush=True)
+
+
+class _Server:
+    def __init__(self, pack: Path, flight: Path, threads: int):
+        _drop_cache(pack)
+        self.p = subprocess.Popen([sys.executable, __file__, "_child", str(pack), str(flight),
+                                   "--threads", str(threads)], stdin=subprocess.PIPE,
+                                  stdout=subprocess.PIPE, text=True)
+        self.info = self._read()
+
+    def _read(self) -> dict:
+        line = self.p.stdout.readline()
+        if not line:
+            raise SystemExit(f"pack child exited with {self.p.wait()}")
+        return json.loads(line)
+
+    def ask(self, cmd: str) -> dict:
+        self.p.stdin.write(cmd + "\n")
+        self.p.stdin.flush()
+        return self._read()
+
+    def close(self) -> dict:
+        out = self.ask("end")
+        self.p.wait()
+        return out
 
 
 def packs(args) -> dict:
-    runs = []
+    """Both packs served at once, frames interleaved (the order alternating), so that load from
+    other processes on a shared machine falls on both alike."""
+    from mapdb import flightlog
+
+    n_frames = len(flightlog.read_flight(args.flight))
+    servers = [_Server(p, args.flight, args.threads) for p in (args.small, args.big)]
+    frames = [[] for _ in servers]
+    for s in servers:
+        s.ask("0")  # warm-up: lazy model state, first tiles (untimed, as tools/bench_query.py)
     for r in range(args.rounds):
-        for pack in (args.small, args.big):
-            _drop_cache(pack)
-            cmd = [sys.executable, __file__, "_child", str(pack), str(args.flight),
-                   "--threads", str(args.threads)]
-            out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-            runs.append({"round": r, **json.loads(out.strip().splitlines()[-1])})
-            print(json.dumps({k: v for k, v in runs[-1].items() if k != "fixes"}),
-                  file=sys.stderr, flush=True)
+        for i in range(1, n_frames):
+            order = (0, 1) if (i + r) % 2 == 0 else (1, 0)
+            for j in order:
+                frames[j].append({"round": r, "frame": i, **servers[j].ask(str(i))})
+        for s in servers:
+            s.ask("new")
+    runs = [{**s.info, **s.close(), "frames": f} for s, f in zip(servers, frames)]
+    for run in runs:
+        print(json.dumps({k: v for k, v in run.items() if k != "frames"}), file=sys.stderr)
     return {"runs": runs}
 
 
 def pack_table(res: dict) -> str:
-    by = {}
-    for run in res["runs"]:
-        by.setdefault(run["pack"], []).append(run)
     lines = ["| pack | tiles | open ms | index load ms | Localizer init s | RSS after init MB | "
-             "RSS peak MB | frame ms (median) | frame ms (mean) |", "|---|---|---|---|---|---|---|---|---|"]
-    for pack, runs in by.items():
-        ms = np.concatenate([r["frame_ms"] for r in runs])
-        lines.append(f"| {Path(pack).name} | {runs[0]['tiles']:,} | "
-                     f"{max(r['open_ms'] for r in runs)} | {max(r['index_load_ms'] for r in runs)} | "
-                     f"{max(r['localizer_init_s'] for r in runs)} | "
-                     f"{max(r['rss_after_init_mb'] for r in runs)} | "
-                     f"{max(r['rss_peak_mb'] for r in runs)} | {np.median(ms):.0f} | {ms.mean():.0f} |")
+             "RSS end MB | RSS peak MB | frame ms wall (median / mean) | frame CPU ms (median / "
+             "mean) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for run in res["runs"]:
+        ms = np.array([f["ms"] for f in run["frames"]])
+        cpu = np.array([f["cpu_ms"] for f in run["frames"]])
+        lines.append(f"| {Path(run['pack']).name} | {run['tiles']:,} | {run['open_ms']} | "
+                     f"{run['index_load_ms']} | {run['localizer_init_s']} | "
+                     f"{run['rss_after_init_mb']} | {run['rss_end_mb']} | {run['rss_peak_mb']} | "
+                     f"{np.median(ms):.0f} / {ms.mean():.0f} | "
+                     f"{np.median(cpu):.0f} / {cpu.mean():.0f} |")
+    a, b = res["runs"]
+    same = sum(x["fix"][:2] == y["fix"][:2] for x, y in zip(a["frames"], b["frames"]))
+    ratio = {k: float(np.mean([y[k] for y in b["frames"]]) / np.mean([x[k] for x in a["frames"]]))
+             for k in ("ms", "cpu_ms")}
+    lines.append(f"\nbig / small, mean per frame: wall {ratio['ms']:.2f}, CPU {ratio['cpu_ms']:.2f};"
+                 f" same status and tile on {same} of {len(a['frames'])} frames")
     return "\n".join(lines)
 
 
@@ -344,7 +398,7 @@ def main() -> None:
     c.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     if args.cmd == "_child":
-        print(json.dumps(pack_child(args.pack, args.flight, args.threads)))
+        pack_child(args.pack, args.flight, args.threads)
         return
     if args.cmd == "descriptors":
         args.kinds = args.kinds.split(",")

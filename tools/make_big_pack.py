@@ -17,8 +17,6 @@ resumes (same arguments, same bytes).
 from __future__ import annotations
 
 import argparse
-import hashlib
-import json
 import logging
 import math
 import os
