@@ -12,13 +12,15 @@ Kinds (ids are row numbers; every search setting is stored in the serialized ind
 - ``hnsw``: `IndexHNSWFlat` (graph of `HNSW_M` links a node), exact vectors.
 - ``auto``: `flat` below `AUTO_IVF_MIN` tiles, `ivfflat` from there on.
 
-Why `auto` picks so (benchmarks/index.md, `tools/bench_index.py`; 128-d XFeat-like descriptors,
-cross-date queries, one query at a time on the 2-core development CPU): exact search costs
-~3.5 ms a query at 100k vectors and ~56 ms at 1M; IVF-flat answers 1M in ~1-2 ms at recall@10
->= 0.95, trains in seconds on a sample and is deterministic. Real descriptors are concentrated
-(pairwise cosine 0.98-0.996), so the ten nearest rows of a query lie within ~1e-3 of each other:
-32-byte PQ codes cannot rank them (recall@10 ~0.03 at 1M), re-ranking needs a large `k_factor`,
-and HNSW needs a large `efSearch` and minutes of single-threaded build to reach the same recall.
+Why `auto` picks so (benchmarks/index.md, `tools/bench_index.py`: 1M synthetic descriptors with
+the statistics of real 128-d XFeat ones, cross-date queries, one query at a time on the 2-core
+development CPU): exact search costs 2-4 ms a query at 100k vectors and ~50 ms at 1M; IVF-flat
+answers 1M in ~1.9 ms at recall@10 0.989, trains in ~25 s on a sample, is deterministic and no
+bigger than flat. Real descriptors are concentrated (pairwise cosine 0.98-0.996), so the ten
+nearest rows of a query lie within ~1e-3 of each other: 32-byte PQ codes cannot rank them
+(recall@10 0.025 at 1M), re-ranking needs 64-byte codes and k x 128 candidates (0.973, and it
+stores the exact vectors too), HNSW needs efSearch 256 (0.968, 1.5 ms) after a 4-minute
+single-threaded build.
 
 Training uses faiss' k-means with a fixed seed on a fixed, evenly spaced sample of rows, and HNSW
 inserts with one thread, so the same descriptors always give the same serialized bytes (a resumed
@@ -53,8 +55,8 @@ HNSW_EF_CONSTRUCTION = 40
 HNSW_EF_SEARCH = 256
 # faiss parallelises a search over its queries: a single query gains nothing from more threads
 # and, when the cores are busy (torch's threads in the same process, other processes), waits for
-# them to be scheduled; the benchmark measured flat search at 30k vectors at 13 ms a query on two
-# threads against 0.7 ms on one. Batches smaller than this search on one thread.
+# them to be scheduled; flat search over 100k vectors took 15.5 ms a query on two threads against
+# 4.3 ms on one (benchmarks/index.md). Batches smaller than this search on one thread.
 PARALLEL_MIN_QUERIES = 16
 KINDS = ("auto", "flat", "ivfflat", "ivfpq", "ivfpq-rerank", "hnsw")
 TRAINED = ("ivfflat", "ivfpq", "ivfpq-rerank")

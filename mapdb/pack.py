@@ -512,7 +512,7 @@ class Pack:
 
     def _column(self, key: str) -> np.ndarray:
         """A whole per-tile column, read on first use and cached read-only (nothing is read at
-        open: a pack of millions of tiles opens in milliseconds)."""
+        open: a 100,000-tile pack opens in ~5 ms, benchmarks/index.md)."""
         if key not in self._cache:
             name = COLUMNS[key][0] if key in COLUMNS else key
             arr = np.asarray(self._read(name))

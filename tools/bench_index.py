@@ -16,7 +16,7 @@ the statistics of both sets to show how close the synthetic set is.
 
 `packs`: each pack served by its own fresh process (its file pages dropped from the page cache
 first): open time, index load, resident memory after opening and at the end, and per-frame wall
-and CPU time of `mapdb.query.Localizer` over FLIGHT (the first frame untimed, as
+and CPU time of `mapdb.query.Localizer` over FLIGHT (the first frame reported apart, as
 tools/bench_query.py), `--rounds` times over. The two processes localize the same frame one after
 the other, in alternating order, so that load from other processes falls on both alike.
 
@@ -327,6 +327,27 @@ class _Server:
         return out
 
 
+def distractor_probe(pack: Path, probe: Path, k: int = K_QUERY) -> dict:
+    """How hard `pack`'s distractors compete: `probe` holds the same tiles as the pack's source on
+    another date (the same grid, so the same candidate ordinals); its descriptors search the pack's
+    index. Distractors are the rows past the source's candidates (tools/make_big_pack.py)."""
+    from mapdb import index as fi
+    from mapdb.pack import Pack
+
+    with Pack(probe) as pr, Pack(pack) as pk:
+        q, qc = pr.global_desc(), pr.candidates()
+        cand = pk.candidates()
+        _, ids = fi.search(pk.index(), q, k)
+    row_of = {int(c): i for i, c in enumerate(cand)}
+    true = np.array([row_of.get(int(c), -1) for c in qc])
+    found = ids == true[:, None]
+    distractor = cand[np.maximum(ids, 0)] > qc.max()
+    return {"pack": str(pack), f"distractor_share_top{k}": round(float(distractor.mean()), 3),
+            "distractor_share_top5": round(float(distractor[:, :5].mean()), 3),
+            "same_tile_rank_median": float(np.median(np.where(found.any(1), found.argmax(1), k))),
+            f"same_tile_missing_from_top{k}": int((~found.any(1)).sum()), "queries": len(q)}
+
+
 def packs(args) -> dict:
     """Both packs served at once, frames interleaved (the order alternating), so that load from
     other processes on a shared machine falls on both alike."""
@@ -335,8 +356,8 @@ def packs(args) -> dict:
     n_frames = len(flightlog.read_flight(args.flight))
     servers = [_Server(p, args.flight, args.threads) for p in (args.small, args.big)]
     frames = [[] for _ in servers]
-    for s in servers:
-        s.ask("0")  # warm-up: lazy model state, first tiles (untimed, as tools/bench_query.py)
+    # warm-up: lazy model state, first tiles (kept out of the means, as tools/bench_query.py)
+    first = [s.ask("0")["ms"] for s in servers]
     for r in range(args.rounds):
         for i in range(1, n_frames):
             order = (0, 1) if (i + r) % 2 == 0 else (1, 0)
@@ -344,22 +365,26 @@ def packs(args) -> dict:
                 frames[j].append({"round": r, "frame": i, **servers[j].ask(str(i))})
         for s in servers:
             s.ask("new")
-    runs = [{**s.info, **s.close(), "frames": f} for s, f in zip(servers, frames)]
+    runs = [{**s.info, **s.close(), "first_frame_ms": ms, "frames": f}
+            for s, ms, f in zip(servers, first, frames)]
     for run in runs:
         print(json.dumps({k: v for k, v in run.items() if k != "frames"}), file=sys.stderr)
-    return {"runs": runs}
+    probes = [distractor_probe(p, args.probe) for p in (args.small, args.big)] if args.probe \
+        else []
+    return {"runs": runs, "probes": probes}
 
 
 def pack_table(res: dict) -> str:
     lines = ["| pack | tiles | open ms | index load ms | Localizer init s | RSS after init MB | "
-             "RSS end MB | RSS peak MB | frame ms wall (median / mean) | frame CPU ms (median / "
-             "mean) |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "RSS end MB | RSS peak MB | first frame ms | frame ms wall (median / mean) | "
+             "frame CPU ms (median / mean) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for run in res["runs"]:
         ms = np.array([f["ms"] for f in run["frames"]])
         cpu = np.array([f["cpu_ms"] for f in run["frames"]])
         lines.append(f"| {Path(run['pack']).name} | {run['tiles']:,} | {run['open_ms']} | "
                      f"{run['index_load_ms']} | {run['localizer_init_s']} | "
                      f"{run['rss_after_init_mb']} | {run['rss_end_mb']} | {run['rss_peak_mb']} | "
+                     f"{run['first_frame_ms']:.0f} | "
                      f"{np.median(ms):.0f} / {ms.mean():.0f} | "
                      f"{np.median(cpu):.0f} / {cpu.mean():.0f} |")
     a, b = res["runs"]
@@ -368,6 +393,15 @@ def pack_table(res: dict) -> str:
              for k in ("ms", "cpu_ms")}
     lines.append(f"\nbig / small, mean per frame: wall {ratio['ms']:.2f}, CPU {ratio['cpu_ms']:.2f};"
                  f" same status and tile on {same} of {len(a['frames'])} frames")
+    stages = sorted({s for run in res["runs"] for f in run["frames"] for s in f["stage_ms"]})
+    lines += ["", "| pack | " + " | ".join(f"{s} ms" for s in stages) + " |",
+              "|---|" + "---|" * len(stages)]
+    for run in res["runs"]:
+        mean = [np.mean([f["stage_ms"].get(s, 0.0) for f in run["frames"]]) for s in stages]
+        lines.append(f"| {Path(run['pack']).name} | " + " | ".join(f"{v:.1f}" for v in mean) + " |")
+    for pr in res.get("probes", []):
+        lines.append(f"\n{Path(pr['pack']).name}: " + ", ".join(f"{k} {v}" for k, v in pr.items()
+                                                               if k != "pack"))
     return "\n".join(lines)
 
 
@@ -391,6 +425,8 @@ def main() -> None:
     p.add_argument("flight", type=Path)
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--probe", type=Path, default=None,
+                   help="pack of SMALL's source tiles on another date: how hard distractors compete")
     p.add_argument("--json", type=Path, default=None)
     c = sub.add_parser("_child")
     c.add_argument("pack", type=Path)
