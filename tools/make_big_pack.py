@@ -116,6 +116,10 @@ def _batch(rows: np.ndarray, n_real: int, real: dict, pool: dict, cells: dict,
            desc: np.ndarray, tile_px: int, crs) -> dict:
     """Pack rows `rows`: copies of the source below `n_real`, distractors from there on."""
     r, k = rows[rows < n_real], rows[rows >= n_real] - n_real
+    if not len(k):  # only source rows: a copy of the source
+        out = {key: [real[key][i] for i in r] if key == "jpeg" else real[key][r] for key in real}
+        out["global"] = desc[rows]
+        return out
     donor = k % len(pool["global"])
     last = int(real["candidate"][-1])
     dist = {
