@@ -10,7 +10,6 @@ import pytest
 
 from mapdb import index as fi
 
-THREADS = faiss.omp_get_max_threads()
 
 
 def unit_rows(n: int, d: int, seed: int = 0) -> np.ndarray:
@@ -74,6 +73,7 @@ def test_approximate_kinds_keep_recall(kind):
 
 
 def test_ivf_kinds_follow_their_params():
+    threads = faiss.omp_get_max_threads()  # whatever mapdb.threads set it to so far
     x = clustered_rows(3000, 64, seed=7)
     flat_ivf = fi.build_index(x, "ivfflat")
     p = fi.ivf_params(3000)
@@ -85,7 +85,7 @@ def test_ivf_kinds_follow_their_params():
     assert base.ntotal == 3000  # added once, through the refine index
     h = fi.build_index(x, "hnsw")
     assert h.hnsw.efSearch == fi.HNSW_EF_SEARCH
-    assert faiss.omp_get_max_threads() == THREADS  # the one-thread insert restored the setting
+    assert faiss.omp_get_max_threads() == threads  # the one-thread insert restored the setting
 
 
 @pytest.mark.parametrize("kind", ["ivfflat", "ivfpq-rerank", "hnsw"])
@@ -102,6 +102,7 @@ def test_ivf_trains_on_an_evenly_spaced_sample():
 
 
 def test_single_queries_search_on_one_thread(monkeypatch):
+    faiss.omp_set_num_threads(2)  # as if two were configured: batches use them, singles not
     seen = []
     idx = fi.build_index(unit_rows(300, 8), "flat")
 
@@ -114,8 +115,8 @@ def test_single_queries_search_on_one_thread(monkeypatch):
 
     fi.search(Spy(), unit_rows(1, 8), 3)
     fi.search(Spy(), unit_rows(fi.PARALLEL_MIN_QUERIES, 8), 3)
-    assert seen == [(1, 1), (fi.PARALLEL_MIN_QUERIES, THREADS)]
-    assert faiss.omp_get_max_threads() == THREADS
+    assert seen == [(1, 1), (fi.PARALLEL_MIN_QUERIES, 2)]
+    assert faiss.omp_get_max_threads() == 2
 
 
 def test_ivfpq_on_3000_vectors():

@@ -74,3 +74,27 @@ def test_resume_of_a_missing_or_empty_file_starts_over(tmp_path):
         assert w.done == set()
         w.write(ok(0))
     assert path.read_text().count("\n") == 2
+
+
+def test_fixes_schema_matches_the_writer(tmp_path):
+    import json
+    from pathlib import Path
+
+    jsonschema = pytest.importorskip("jsonschema")
+    schema = json.loads((Path(__file__).resolve().parents[1] / "schemas" /
+                         "fixes.schema.json").read_text())
+    assert set(FIX_COLUMNS) == set(schema["properties"])
+    assert set(schema["properties"]["status"]["enum"]) == {s.value for s in Status}
+    validator = jsonschema.Draft202012Validator(schema)
+    path = tmp_path / "fixes.csv"
+    write_fixes([ok(0), Fix("f1.jpg", Status.NO_MATCH, inliers=7, ms_total=5.0, ms={"load": 1.0}),
+                 Fix("f2.jpg", Status.UNREADABLE)], path, profile=True)
+    numeric = set(FIX_COLUMNS) - {"image", "status", "crs", "position"}
+    for row in csv.DictReader(open(path, newline="")):
+        obj = {k: (float(v) if (k in numeric or k.startswith("ms_")) else v)
+               for k, v in row.items() if v != ""}
+        for k in ("inliers", "tile"):
+            if k in obj:
+                obj[k] = int(obj[k])
+        errors = list(validator.iter_errors(obj))
+        assert not errors, (row["image"], [e.message for e in errors])

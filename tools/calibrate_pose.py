@@ -78,14 +78,16 @@ def collect(pack: Path, csv_path: Path, conf: dict, with_attitude: bool) -> list
     from mapdb import flight, geo
     from mapdb.query import Localizer
 
-    class Recording(Localizer):
-        def _camera_pose(self, shot, cand):
-            cp, why = super()._camera_pose(shot, cand)
-            self.last_pose = cp
-            return cp, why
-
     truth = {r["image"]: r for r in csv.DictReader(open(csv_path, newline=""))}
-    loc = Recording(pack, conf)
+    loc = Localizer(pack, conf)
+    solve = loc.solver.solve
+
+    def recording(shot, cand):  # keep the last solved pose: its tilt covariance is not a column
+        cp, why = solve(shot, cand)
+        loc.last_pose = cp
+        return cp, why
+
+    loc.solver.solve = recording
     out = []
     for fr in flight.read_flight(csv_path):
         if not with_attitude:

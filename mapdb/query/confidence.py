@@ -47,16 +47,19 @@ def confidence(inliers: int, rival_ratio: float, swept: bool) -> Optional[float]
     return 1.0 / (1.0 + math.exp(-z))
 
 
-def fit(x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 50) -> np.ndarray:
-    """Logistic regression by iteratively reweighted least squares (ridge on all but the bias)."""
+def fit(x: np.ndarray, y: np.ndarray, weights: Optional[np.ndarray] = None, l2: float = 1e-2,
+        iters: int = 50) -> np.ndarray:
+    """Weighted logistic regression by iteratively reweighted least squares (ridge on all but
+    the bias)."""
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    sw = np.ones(len(y)) if weights is None else np.asarray(weights, np.float64)
     w = np.zeros(x.shape[1])
     reg = l2 * np.eye(x.shape[1])
     reg[0, 0] = 0.0
     for _ in range(iters):
         p = 1.0 / (1.0 + np.exp(-(x @ w)))
-        g = x.T @ (p - y) + reg @ w
-        h = (x * (p * (1 - p))[:, None]).T @ x + reg + 1e-9 * np.eye(x.shape[1])
+        g = x.T @ (sw * (p - y)) + reg @ w
+        h = (x * (sw * p * (1 - p))[:, None]).T @ x + reg + 1e-9 * np.eye(x.shape[1])
         step = np.linalg.solve(h, g)
         w -= step
         if np.abs(step).max() < 1e-8:

@@ -41,6 +41,19 @@ class YawHypothesis:
     factor: float  # inlier bar multiplier
 
 
+def above_terrain(frame: Frame, ground: Optional[float]) -> Frame:
+    """A frame logging only its height in the terrain's datum (alt_amsl_m): its height above
+    the ground at a pack's typical terrain height `ground` (the scale plan tolerates the rest;
+    the pose then measures the real height). Other frames as they are."""
+    import dataclasses
+
+    if frame.alt_agl_m is not None or frame.alt_amsl_m is None or ground is None:
+        return frame
+    if frame.alt_amsl_m - ground <= 0:
+        return frame
+    return dataclasses.replace(frame, alt_agl_m=frame.alt_amsl_m - ground)
+
+
 def frame_gsd(frame: Frame, conf: QueryConf) -> Optional[float]:
     return conf.gsd or frame.gsd()
 

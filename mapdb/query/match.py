@@ -129,3 +129,95 @@ class Matcher:
         if not (0 <= cx <= tile_px and 0 <= cy <= tile_px):
             return None  # the frame centre must land on the verified tile
         return Match(h, int(inl.sum()), k0[inl], k1[inl], (float(cx), float(cy)))
+
+
+def _chw(hwc: np.ndarray):
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(np.asarray(hwc, np.float32).transpose(2, 0, 1)))
+
+
+class Verifier:
+    """The candidates of one prepared hypothesis, verified: SASCM's region B in each tile, fine
+    keypoints of the frame's region A against the tile's in region B, the homography checks."""
+
+    def __init__(self, pack, tiles, matcher: Matcher, policy, conf: QueryConf, head,
+                 stride: int) -> None:
+        self.pack, self.tiles, self.matcher = pack, tiles, matcher
+        self.policy, self.conf, self.head, self.stride = policy, conf, head, stride
+        self.tile_px = int(pack.tile_px)
+
+    def world(self, tile: int, px) -> tuple[float, float]:
+        return localize.tile_to_world(self.pack.spec(tile).transform, px)
+
+    def verify(self, image: np.ndarray, image_gsd: float, prep, q, cands: list, plan, hyp,
+               timer, first_good: bool = False, rectify=None) -> list:
+        """The candidates that pass; with `first_good` (near a prediction) the first one with
+        `accept_inliers` ends the search."""
+        from mapdb import prepare
+
+        c = self.conf
+        if c.retrieval_only:  # ablation: the retrieved tile's centre is the fix
+            top = cands[0]
+            top.center_px = (self.tile_px / 2.0, self.tile_px / 2.0)
+            top.xy = self.world(top.tile, top.center_px)
+            top.score, top.factor = top.retrieval, hyp.factor
+            return [top]
+        f = fine_factor(c, min(image.shape[:2]), image_gsd, prep.gsd)
+        with timer("fine"):
+            prep_f = prep if f == 1 else prepare.prepare(image, image_gsd, prep.level, prep.gsd / f,
+                                                         prep.yaw_deg, rectify)
+            ox, oy, side = q.box  # region A: the frame's central region, at the fine scale
+            fr = keep_inside(self.matcher.detect(prep_f.image, region=tuple(
+                v * f for v in (ox, oy, ox + side, oy + side))), prep_f.mask)
+        if len(fr["keypoints"]) < 4:
+            return []
+        out: list = []
+        for cand in cands:
+            with timer("coarse"):
+                box = self.region_b(q, prep, cand, out)
+            if box is None:
+                continue
+            with timer("tile"):
+                tall = self.tiles.fine(cand.tile, f, self.matcher.detect_tile)
+            with timer("fine"):
+                tf = subset(tall, in_box(tall["keypoints"], tuple(v * f for v in box)))
+                m = self.matcher.verify(fr, tf, prep_f.image.shape[1::-1],
+                                        (int(self.tile_px * f),) * 2, prep_f.center, f,
+                                        self.tile_px, plan.scale_range)
+            if m is not None:
+                out.append(self.accept(cand, m, prep_f, hyp, plan))
+                if first_good and m.inliers >= c.accept_inliers:
+                    break  # near a prediction, the first well-verified tile is the answer
+        return out
+
+    def region_b(self, q, prep, cand, verified: list):
+        """Where in the tile to look (x0, y0, x1, y1 tile px): around SASCM's estimate of where
+        the frame centre lands, or the whole tile; None when that place is already verified."""
+        from mapdb import coarse
+
+        whole = (0.0, 0.0, float(self.tile_px), float(self.tile_px))
+        if self.conf.coarse != "sascm":
+            return whole
+        s = self.stride
+        tdense = self.tiles.dense(cand.tile).astype(np.float32)
+        cm = coarse.coarse_match(_chw(q.dense), _chw(tdense), head=self.head)
+        if cm.get("center_b") is None or cm.get("support", 0) <= 0:
+            return whole
+        r, col = cm["center_b"]
+        ox, oy, side = q.box
+        # centre of the frame crop's cell grid -> where the frame centre lands
+        cy = (r + 0.5) * s + (prep.center[1] - oy - q.dense.shape[0] * s / 2)
+        cx = (col + 0.5) * s + (prep.center[0] - ox - q.dense.shape[1] * s / 2)
+        if self.policy.seen(self.world(cand.tile, (cx, cy)), verified):
+            return None
+        half = side * self.conf.region_margin / 2 + 2 * s
+        return (cx - half, cy - half, cx + half, cy + half)
+
+    def accept(self, cand, m: Match, prep_f, hyp, plan):
+        cand.inliers, cand.match, cand.center_px = m.inliers, m, m.center_px
+        cand.xy = self.world(cand.tile, m.center_px)
+        cand.yaw = localize.estimated_yaw(prep_f.yaw_deg, m.h, prep_f.center)
+        cand.score = m.inliers + cand.retrieval  # inliers dominate; retrieval breaks ties
+        cand.factor, cand.prep, cand.level = hyp.factor, prep_f, plan.level
+        return cand

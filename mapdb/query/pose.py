@@ -363,3 +363,93 @@ def _map_pose(obj, img, k: Intrinsics, sol, frame: LocalFrame, method: str,
                       float(p[2]), float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))), len(obj),
                       cov[3:5, 3:5], k.focal_px, False, method + "+prior" if prior else method,
                       cov[1:3, 1:3])
+
+
+class CameraSolver:
+    """The pose stage of the query: from a verified candidate to the camera's pose, and the
+    checks against the log that refuse an impossible one."""
+
+    def __init__(self, pack, tiles, conf) -> None:
+        self.pack = pack
+        self.tiles = tiles  # query.cache.TileCache: terrain heights of the tiles
+        self.conf = conf
+        self.levels = list(pack.levels)
+        self.tile_px = int(pack.tile_px)
+
+    def correspondences(self, cand) -> tuple[np.ndarray, np.ndarray]:
+        """The candidate's inliers as decoded-image pixels (N, 2; OpenCV convention) and map
+        points (N, 3: working-CRS x, y and the terrain height, 0 on a plane)."""
+        from mapdb import localize, terrain
+
+        m, prep = cand.match, cand.prep
+        f = self.levels[cand.level] / prep.gsd  # the fine matching scale
+        # frame keypoints: prepared px (OpenCV centres) -> decoded image px
+        corner = np.asarray(m.frame_kp, np.float64) + 0.5
+        img = localize.project(np.linalg.inv(prep.to_prep), corner) - 0.5
+        tile_px = (np.asarray(m.tile_kp, np.float64) + 0.5) / f
+        wx, wy = self.pack.spec(cand.tile).transform @ (tile_px[:, 0], tile_px[:, 1])
+        hts = self.tiles.heights(cand.tile)
+        wz = np.zeros(len(wx)) if hts is None else terrain.grid_height(hts, self.tile_px, tile_px)
+        return img, np.column_stack([wx, wy, wz])
+
+    def solve(self, shot, cand) -> tuple[Optional[CameraPose], str]:
+        """(pose, '') from the candidate's correspondences, or (None, why not)."""
+        img, world = self.correspondences(cand)
+        lf = LocalFrame.at(self.pack.crs, float(np.mean(world[:, 0])), float(np.mean(world[:, 1])))
+        frame, k, c = shot.frame, shot.k, self.conf
+        if k is None:
+            cp = solve_unknown_focal(img, world, shot.size, lf)
+            return (cp, "") if cp is not None else (
+                None, "focal length unknown and not told by this near-nadir view")
+        if frame.roll_deg is not None and frame.pitch_deg is not None:
+            prior = AttitudePrior(frame.roll_deg, frame.pitch_deg, c.attitude_sigma_deg)
+        else:
+            prior = AttitudePrior(0.0, 0.0, c.free_tilt_sigma_deg)
+        cp = solve(img, world, k, lf, c.pose_method, prior, c.pose_inflation)
+        return (cp, "") if cp is not None else (None, "the camera pose did not solve")
+
+    def height_above_ground(self, cp: CameraPose, level: int) -> float:
+        ground = self.tiles.height_at(cp.x, cp.y, level)  # terrain under the camera
+        return cp.height_m - (ground or 0.0)
+
+    def implausible(self, frame, cp: CameraPose, height: float) -> str:
+        """Why a solved pose cannot be the camera's (below ground, or far from the logged height
+        or tilt), '' when it can. A free and strong false-fix filter."""
+        c = self.conf
+        if height <= 0:
+            return f"the camera would be {height:.1f} m, below the map surface"
+        alt = frame.alt_agl_m
+        if alt and abs(height - alt) > c.max_alt_err * alt:
+            return (f"the camera would be {height:.0f} m above the ground, the log says "
+                    f"{alt:.0f} m (more than {c.max_alt_err:.0%} off)")
+        if frame.roll_deg is not None and frame.pitch_deg is not None:
+            err = float(np.hypot(cp.roll_deg - frame.roll_deg, cp.pitch_deg - frame.pitch_deg))
+            if err > c.max_tilt_err_deg:
+                return (f"the camera tilt (roll {cp.roll_deg:.1f}, pitch {cp.pitch_deg:.1f}) is "
+                        f"{err:.0f} deg from the logged attitude")
+        return ""
+
+    def apply(self, fix, shot, cand) -> None:
+        """Make `fix` (the image centre's) the camera's when its pose solves: position, height
+        above the ground, attitude, covariance; IMPLAUSIBLE when the pose contradicts the log.
+        Without a pose the fix stays the image centre's, and the log says why."""
+        import logging
+
+        from mapdb import geo
+        from mapdb.types import Position, Status
+
+        cp, why = self.solve(shot, cand)
+        if cp is None:
+            logging.getLogger(__name__).info("%s: %s; reporting the image centre", fix.image, why)
+            return
+        lon, lat = (float(v[0]) for v in geo.to_lonlat([cp.x], [cp.y], self.pack.crs))
+        height = self.height_above_ground(cp, cand.level)
+        fix.lat, fix.lon, fix.x, fix.y = lat, lon, cp.x, cp.y
+        fix.alt_m, fix.yaw_deg = round(height, 2), round(cp.yaw_deg, 2)
+        fix.roll_deg, fix.pitch_deg = round(cp.roll_deg, 2), round(cp.pitch_deg, 2)
+        fix.position = Position.CAMERA
+        fix.sigma_e_m, fix.sigma_n_m = (float(np.sqrt(cp.cov_en[i, i])) for i in (0, 1))
+        fix.cov_en_m2 = float(cp.cov_en[0, 1])
+        problem = self.implausible(shot.frame, cp, height)
+        if problem:
+            fix.status, fix.message = Status.IMPLAUSIBLE, problem

@@ -44,6 +44,18 @@ class Retriever:
         self.tile_levels = pack.levels_col()
         self.tile_px = int(pack.manifest["tile_px"])
         self.stride = int(pack.manifest["models"]["backbone"]["dense_stride"])
+        b = pack.bounds()
+        self.centres = np.column_stack([(b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2])
+        self.half_diag = self.tile_px * pack.gsd_col() / np.sqrt(2)
+
+    def near(self, xy, radius: float, alt_m: Optional[float] = None) -> np.ndarray:
+        """Tiles whose centre lies within `radius` of `xy` (a prediction of the camera's
+        position) plus what separates the camera from the frame centre (height x
+        tan(search_tilt_deg)) and a tile's half diagonal."""
+        reach = (radius + (alt_m or 0.0) * np.tan(np.radians(self.conf.search_tilt_deg))
+                 + self.half_diag)
+        d = np.hypot(self.centres[:, 0] - xy[0], self.centres[:, 1] - xy[1])
+        return np.flatnonzero(d <= reach)
 
     def describe(self, prep: prepare.Prepared) -> FrameQuery:
         from mapdb import extract

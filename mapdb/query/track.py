@@ -191,17 +191,21 @@ class StartPrior:
 
 
 class Flight:
-    """What a flight teaches its next frame: the track, and how its logged yaw relates to the
-    truth. `begin(frame)` says where to search; `end(...)` fuses (or gates) the frame's fix."""
+    """What a flight teaches its next frame: the track, how its logged yaw relates to the truth,
+    and where to search. `search_prior(frame, pred)` says where the frame must be; `gate(...)`
+    decides a fix against the locked track; `observe(frame, fix)` learns from it."""
 
-    def __init__(self, track: Track, interval_s: float = 1.0,
-                 start: Optional[SearchPrior] = None) -> None:
+    def __init__(self, conf, crs=None) -> None:
         from mapdb.query.hypotheses import YawMemory
 
-        self.track = track
+        self.conf = conf
+        self.crs = crs
+        # the retrieval-only ablation's "fixes" are tile centres: nothing a track can follow
+        self.tracking = not (conf.independent or conf.retrieval_only)
+        self.track = Track(conf.track_accel, conf.max_speed_mps, conf.max_gap_s,
+                           conf.track_misses, conf.gate_p)
         self.yaw = YawMemory()
-        self.interval_s = interval_s
-        self.start = start
+        self.start: Optional[SearchPrior] = None
         self.t_last: Optional[float] = None
         self.heading: Optional[float] = None  # estimated yaw of the last accepted fix
         self.fixes = 0
@@ -214,15 +218,105 @@ class Flight:
         self.t_last, self.heading, self.fixes = None, None, 0
 
     def time_of(self, timestamp: Optional[str]) -> float:
-        """The frame's time: its timestamp, else `interval_s` after the previous frame."""
+        """The frame's time: its timestamp, else `frame_interval_s` after the previous frame."""
         t = parse_time(timestamp)
         if t is None:
-            t = (self.t_last if self.t_last is not None else 0.0) + self.interval_s
+            t = (self.t_last if self.t_last is not None else 0.0) + self.conf.frame_interval_s
         return t
 
     def prediction(self, t: float) -> Optional[Prediction]:
+        """The locked track's prediction for time `t` (None: no track, or not tracking)."""
+        if not self.tracking:
+            return None
         pred = self.track.predict(t)
         return pred if self.track.locked else None
+
+    def _xy(self, lat: float, lon: float) -> np.ndarray:
+        from mapdb import geo
+
+        x, y = geo.from_lonlat([lon], [lat], self.crs)
+        return np.array([float(x[0]), float(y[0])])
+
+    def set_start(self, prior: Optional[StartPrior], centres: np.ndarray, reach: float,
+                  where: str = "the pack") -> None:
+        """Search the flight's first frames within `prior` (until the first fix); refused when
+        it lies wholly outside the tiles (`centres`, each reaching `reach` metres)."""
+        from mapdb.errors import InputError
+
+        if prior is None:
+            self.start = None
+            return
+        xy = self._xy(prior.lat, prior.lon)
+        d = np.hypot(centres[:, 0] - xy[0], centres[:, 1] - xy[1])
+        if not np.any(d <= prior.radius_m + reach):
+            raise InputError(f"--prior {prior.lat},{prior.lon},{prior.radius_m:g}: lies outside "
+                             f"{where} (nearest tile {d.min():.0f} m away); check the "
+                             "coordinates (LAT,LON order) or the pack")
+        self.start = SearchPrior(xy, prior.radius_m, "start")
+
+    def search_prior(self, frame, pred: Optional[Prediction]) -> Optional[SearchPrior]:
+        """Where this frame must be: the locked track, else the frame's own prior (prior_lat /
+        prior_lon / prior_sigma_m), else the flight's start prior until the first fix."""
+        if not self.tracking:
+            return None
+        if pred is not None:
+            return SearchPrior(pred.xy, pred.radius(3.0), "track")
+        if frame.prior_lat is not None and frame.prior_lon is not None:
+            sigma = frame.prior_sigma_m or DEFAULT_PRIOR_SIGMA_M
+            return SearchPrior(self._xy(frame.prior_lat, frame.prior_lon), 3.0 * sigma, "frame")
+        if self.start is not None and self.fixes == 0:
+            return self.start
+        return None
+
+    def fix_cov(self, frame, fix) -> np.ndarray:
+        """A fix's position covariance for the track (m^2), with the floor of what it does not
+        model; an image-centre fix (no pose) is the camera's position only within the tilt."""
+        floor = self.conf.fix_floor_m ** 2 * np.eye(2)
+        if fix.sigma_e_m is not None and fix.sigma_n_m is not None:
+            c = fix.cov_en_m2 or 0.0
+            return np.array([[fix.sigma_e_m ** 2, c], [c, fix.sigma_n_m ** 2]]) + floor
+        alt = fix.alt_m or frame.alt_agl_m or 100.0
+        return floor + (alt * math.tan(math.radians(CENTRE_TILT_DEG))) ** 2 * np.eye(2)
+
+    def gate(self, frame, fix, pred: Optional[Prediction], policy) -> None:
+        """A fix outside the locked track's gate becomes `inconsistent` (its position kept for
+        inspection) unless verified far better than any track would be, which restarts it."""
+        import logging
+
+        from mapdb.types import Status
+
+        if pred is None or not fix.ok or fix.x is None:
+            return
+        d2 = self.track.distance2(pred, (fix.x, fix.y), self.fix_cov(frame, fix))
+        status = policy.gate(d2, fix.inliers)
+        if status is Status.OK and d2 > policy.gate_d2:
+            logging.getLogger(__name__).info(
+                "%s: %d inliers override the track (%.0f sigma off); it restarts here",
+                frame.name, fix.inliers, math.sqrt(d2))
+            self.track.reset()
+        if status is not Status.OK:
+            fix.status = status
+            fix.message = (f"{math.hypot(fix.x - pred.xy[0], fix.y - pred.xy[1]):.0f} m from "
+                           f"the track's prediction ({math.sqrt(d2):.1f} sigma) with "
+                           f"{fix.inliers} inliers")
+
+    def observe(self, frame, fix) -> None:
+        """Learn from a fix of this flight (made now, or read back when a query resumes): the
+        yaw offset, and the track (an accepted fix updates it, a failed frame is a miss)."""
+        t = self.time_of(frame.timestamp)
+        if fix.ok:
+            self.yaw.learn(frame.yaw_deg, fix.yaw_deg)
+            self.heading = fix.yaw_deg
+            if self.tracking and fix.x is not None:
+                self.track.offer(t, (fix.x, fix.y), self.fix_cov(frame, fix))
+            self.fixes += 1
+        elif frame.status is None:
+            self.track.miss()
+        self.t_last = t
+
+
+DEFAULT_PRIOR_SIGMA_M = 50.0  # a frame prior without its sigma
+CENTRE_TILT_DEG = 3.0  # an image-centre fix is the camera's position within height x tan(this)
 
 
 def time_order(frames: list, where: str = "the flight") -> list:
