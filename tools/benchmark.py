@@ -126,14 +126,15 @@ def default_benchmarks(data: Path, frames: Optional[int] = None) -> list[Benchma
     nd = {y: naip / f"m_4709963_se_14_1_{y}.tif" for y in ("20090818", "20120731", "20140720")}
     bri = data / "brighton"
     tm = TRACK_METHODS
-    lev_fixed_wing = _tilted(_levir_flight(b[0], n, 31), 10.0)  # bank / pitch up to 10 deg
+    lev_fixed_wing = _tilted(_levir_flight(b[0], n, 31), 10.0,  # bank / pitch up to 10 deg
+                             alt_m=(120.0, 160.0))  # lower: the tilted footprint fits the image
     lev_gimbal = _tilted(_levir_flight(b[1], n, 32), 2.0)  # gimbal wobble up to 2 deg
     naip_tilt = _tilted(_naip_flight(n, 33), 5.0, alt_m=(1000.0, 1800.0))
     return [
         Benchmark("levir-austin",
                   "pack: LEVIR-CD Austin test_1..4 A (earlier date), 0.5 m/px; flights rendered "
                   "from the B (later) images, 170-230 m AGL: nadir (test_1..4), tilted up to "
-                  "10 deg (fixed wing) and 2 deg (gimbal) with the attitude logged (0.5 deg "
+                  "10 deg (fixed wing, 120-160 m) and 2 deg (gimbal) with the attitude logged (0.5 deg "
                   "noise) or withheld, and a long flight for the track",
                   a, {}, tuple(FlightSpec(f"test_{i + 1}", b[i], _levir_flight(b[i], n, i + 1))
                                for i in range(4)) + (
