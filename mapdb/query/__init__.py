@@ -72,6 +72,17 @@ class Shot:
 MIN_RECTIFY_DEG = 0.5  # a logged tilt below this is not worth a perspective warp
 
 
+def _shrink(image: np.ndarray, max_side: Optional[int]) -> np.ndarray:
+    import cv2
+
+    h, w = image.shape[:2]
+    if max_side is None or max(h, w) <= max_side:
+        return image
+    s = max_side / max(h, w)
+    return cv2.resize(image, (max(1, round(w * s)), max(1, round(h * s))),
+                      interpolation=cv2.INTER_AREA)
+
+
 class Localizer:
     """The pack, the models and the caches; `localize(frame)` -> Fix. Frames are expected in
     flight order (what a fix teaches carries to the next frame); `new_flight()` between flights."""
@@ -134,11 +145,13 @@ class Localizer:
                     f"or supply the weights it was built with")
 
     # -- one frame ---------------------------------------------------------------------------
-    def localize(self, frame: Frame) -> Fix:
+    def localize(self, frame: Frame, image: Optional[np.ndarray] = None) -> Fix:
+        """The fix of one frame. `image`: its pixels already decoded ((H, W, 3) uint8 RGB, a
+        live video or camera frame), else they are read from `frame.path`."""
         timer = Timer()
         t0 = time.perf_counter()
         try:
-            fix = self._localize(frame, timer)
+            fix = self._localize(frame, timer, image)
         except FrameError as exc:
             fix = Fix(frame.name, exc.status, message=str(exc))
         except (KeyboardInterrupt, MemoryError):
@@ -154,7 +167,7 @@ class Localizer:
         self.observe(frame, fix)
         return fix
 
-    def _localize(self, frame: Frame, timer: Timer) -> Fix:
+    def _localize(self, frame: Frame, timer: Timer, pixels: Optional[np.ndarray] = None) -> Fix:
         from mapdb.query import hypotheses
 
         if frame.status is not None:
@@ -165,7 +178,7 @@ class Localizer:
         plans = hypotheses.scale_plans(frame, c, self.levels, self.tile_px, frame.width or 1) \
             if known else None
         with timer("load"):
-            image = self._load(frame, plans)
+            image = self._load(frame, plans, pixels)
         full_w = frame.width or image.shape[1]
         if plans is None:
             plans = hypotheses.scale_plans(frame, c, self.levels, self.tile_px, full_w)
@@ -234,7 +247,8 @@ class Localizer:
             rectify = prepare.nadir_homography(k, frame.roll_deg, frame.pitch_deg)
         return Shot(frame, image, k, rectify)
 
-    def _load(self, frame: Frame, plans: Optional[list[ScalePlan]]) -> np.ndarray:
+    def _load(self, frame: Frame, plans: Optional[list[ScalePlan]],
+              pixels: Optional[np.ndarray] = None) -> np.ndarray:
         from mapdb import flight
 
         max_side = self.conf.decode_max_side
@@ -244,6 +258,8 @@ class Localizer:
             p = plans[0]
             max_side = int(self.conf.fine_max_up * max(frame.width, frame.height or 0)
                            * p.frame_gsd / self.levels[p.level])
+        if pixels is not None:  # decoded already: shrink as the decode would have
+            return _shrink(pixels, max_side)
         return flight.load_image(frame, max_side=max_side)
 
     def _try(self, shot: Shot, image_gsd: float, plan: ScalePlan, hyp: YawHypothesis,
@@ -294,20 +310,20 @@ class QueryResult:
 
 
 def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path] = None,
-          kml: Optional[Path] = None, conf: ConfLike = None, profile: bool = False,
-          threads: Optional[int] = None, device: str = "cpu", overwrite: bool = False,
-          resume: bool = False, progress: bool = True,
+          kml: Optional[Path] = None, gpx: Optional[Path] = None, conf: ConfLike = None,
+          profile: bool = False, threads: Optional[int] = None, device: str = "cpu",
+          overwrite: bool = False, resume: bool = False, progress: bool = True,
           flight_options: Optional[Mapping[str, Any]] = None,
           prior: Optional[StartPrior] = None, track: Optional[Path] = None) -> QueryResult:
     """Localize every frame of `flight` against `pack`, in time order; fixes.csv is written as
     the flight goes (`resume`: keep its rows and continue after them), the filtered `track`
-    (CSV, with covariance) too; GeoJSON / KML at the end. `prior`: where the flight starts.
+    (CSV, with covariance) too; GeoJSON / KML / GPX at the end. `prior`: where the flight starts.
     `flight_options`: keyword arguments of `mapdb.flight.read_flight` (kind, srt, images, fps,
     camera, hfov, focal_px, time_offset)."""
     from mapdb import extract
     from mapdb import flight as flights
     from mapdb.outputs import check_outputs
-    from mapdb.query.output import TrackWriter, write_tracks
+    from mapdb.query.output import TrackWriter, utc_times, write_tracks
     from mapdb.query.track import time_order
 
     conf = QueryConf.coerce(conf)  # a bad setting fails here, before any work
@@ -315,8 +331,9 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
     opts = dict(flight_options or {})
     inputs = [Path(pack), Path(flight)] + [Path(opts[k]) for k in ("srt", "images", "camera")
                                            if opts.get(k)]
-    check_outputs({"-o": fixes_path, "--geojson": geojson, "--kml": kml, "--track": track},
-                  inputs, overwrite=overwrite, keep=["-o", "--track"] if resume else [])
+    check_outputs({"-o": fixes_path, "--geojson": geojson, "--kml": kml, "--gpx": gpx,
+                   "--track": track}, inputs, overwrite=overwrite,
+                  keep=["-o", "--track"] if resume else [])
     extract.set_threads(threads)
     frames = time_order(flights.read_flight(Path(flight), **opts), str(flight))
     loc = Localizer(pack, conf, device=device)
@@ -340,7 +357,7 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
                 tracker.write(frame.name, loc.flight)
                 run += 1
         finally:  # interrupted too: the tracks hold every fix made so far
-            write_tracks(writer.rows, geojson, kml)
+            write_tracks(writer.rows, geojson, kml, gpx, utc_times(frames))
     return QueryResult(writer.rows, fixes_path, time.perf_counter() - t0, run)
 
 
