@@ -116,9 +116,10 @@ def _tilted(flight: dict, tilt: float, noise: float = 0.5, **kw) -> dict:
 def default_benchmarks(data: Path, frames: Optional[int] = None) -> list[Benchmark]:
     """The suite over `data` (../shared/data). `frames`: frames per flight (None: full run; real
     photo flights then use every photo). Tilted flights (camera pose) and long ones (the track)
-    run the two mapdb modes only; LONG_FRAMES frames however many `frames` says."""
+    run the two mapdb modes only; long flights have LONG_FRAMES frames (4 x `frames` in a quick
+    run)."""
     n = frames or FULL_FRAMES
-    long_n = LONG_FRAMES if frames is None or frames >= QUICK_FRAMES * 4 else frames * 4
+    long_n = LONG_FRAMES if frames is None or frames > QUICK_FRAMES else frames * 4
     lev = data / "levir-austin"
     a = tuple(lev / f"test_{i}_A_EPSG4326.tif" for i in range(1, 5))
     b = tuple(lev / f"test_{i}_B_EPSG4326.tif" for i in range(1, 5))
