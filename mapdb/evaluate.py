@@ -292,15 +292,22 @@ def calibration(per_frame: list[dict], bins: int = 10) -> Optional[dict]:
     if with_conf:
         pred = np.array([p["confidence"] for p in with_conf], float)
         ok = np.array([p["error_m"] < SUCCESS_M for p in with_conf])
-        edges = np.linspace(0, 1, bins + 1)
-        rel = []
-        for lo, hi in zip(edges[:-1], edges[1:]):
-            sel = (pred >= lo) & ((pred < hi) if hi < 1 else (pred <= hi))
-            if sel.any():
-                rel.append(dict(lo=float(lo), hi=float(hi), n=int(sel.sum()),
-                                predicted=float(pred[sel].mean()), observed=float(ok[sel].mean())))
-        out.update(n_conf=len(with_conf), reliability=rel,
+        out.update(n_conf=len(with_conf), reliability=reliability(pred, ok, bins),
                    brier=float(np.mean((pred - ok) ** 2)))
+    return out
+
+
+def reliability(pred: Sequence[float], correct: Sequence[bool], bins: int = 10) -> list[dict]:
+    """Binned predicted probability vs observed frequency: [{lo, hi, n, predicted, observed}]
+    for the non-empty bins."""
+    pred, correct = np.asarray(pred, np.float64), np.asarray(correct, bool)
+    edges = np.linspace(0, 1, bins + 1)
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (pred >= lo) & ((pred < hi) if hi < 1 else (pred <= hi))
+        if sel.any():
+            out.append(dict(lo=float(lo), hi=float(hi), n=int(sel.sum()),
+                            predicted=float(pred[sel].mean()), observed=float(correct[sel].mean())))
     return out
 
 

@@ -100,7 +100,8 @@ def main(argv=None) -> dict:
     from mapdb.build import build
     from mapdb.demo import SAMPLE
     from mapdb.query import Localizer
-    from mapdb.query.confidence import FEATURES, features, fit, reliability
+    from mapdb.evaluate import reliability
+    from mapdb.query.confidence import FEATURES, features, fit
     from mapdb.simulate import simulate
 
     extract.set_threads(args.threads)

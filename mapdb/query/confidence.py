@@ -14,7 +14,7 @@ import json
 import math
 from functools import lru_cache
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Optional
 
 import numpy as np
 
@@ -65,16 +65,3 @@ def fit(x: np.ndarray, y: np.ndarray, weights: Optional[np.ndarray] = None, l2: 
         if np.abs(step).max() < 1e-8:
             break
     return w
-
-
-def reliability(pred: Sequence[float], correct: Sequence[bool], bins: int = 10) -> list[dict]:
-    """Binned predicted vs observed: [{lo, hi, n, predicted, observed}] for non-empty bins."""
-    pred, correct = np.asarray(pred, np.float64), np.asarray(correct, bool)
-    edges = np.linspace(0, 1, bins + 1)
-    out = []
-    for lo, hi in zip(edges[:-1], edges[1:]):
-        m = (pred >= lo) & ((pred < hi) if hi < 1 else (pred <= hi))
-        if m.any():
-            out.append(dict(lo=float(lo), hi=float(hi), n=int(m.sum()),
-                            predicted=float(pred[m].mean()), observed=float(correct[m].mean())))
-    return out
