@@ -52,3 +52,18 @@ def test_tile_cache_reads_each_tile_once_per_scale():
     tc.fine(5, 1.0, detect)
     assert calls == [2.0, 1.0]
     assert pack.reads == [("tile", 5), ("dense", (5,))]
+
+
+def test_fine_scale_sticks_while_the_altitude_drifts():
+    from mapdb.query.conf import QueryConf
+    from mapdb.query.match import fine_factor
+
+    c = QueryConf()
+    # a 480 px short side at 0.2 m/px against a 0.5 m/px level: 192 px at the level -> f ~ 1.67
+    f = fine_factor(c, 480, 0.2, 0.5)
+    assert f == 2 ** 0.5  # quarter-octave steps, rounded down
+    drift = fine_factor(c, 480, 0.25, 0.5)  # 25 % higher: a step down, within a quarter octave
+    assert drift != f and fine_factor(c, 480, 0.25, 0.5, prefer=f) == f
+    far = fine_factor(c, 480, 0.4, 0.5, prefer=f)  # twice as high: a new scale
+    assert far != f and far == fine_factor(c, 480, 0.4, 0.5)
+    assert fine_factor(c, 480, 0.45, 0.5, prefer=2.0) <= 0.5 / 0.45  # never finer than the frame

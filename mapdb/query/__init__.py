@@ -274,8 +274,10 @@ class Localizer:
         with timer("retrieve"):
             q = self.retriever.describe(prep)
             cands = self.retriever.search(q, prep.level, hyp.top_k, near)
-        with timer("rerank"):
-            cands = self.retriever.rerank(q, cands)[:hyp.top_k]
+        if near is None:  # near a prediction, distance already ranks the tiles
+            with timer("rerank"):
+                cands = self.retriever.rerank(q, cands)
+        cands = cands[:hyp.top_k]
         if not cands:
             return []
         return self.verifier.verify(shot.image, image_gsd, prep, q, cands, plan, hyp, timer,

@@ -33,12 +33,18 @@ class Match:
     center_px: tuple[float, float]  # the frame centre in tile px (scale 1)
 
 
-def fine_factor(conf: QueryConf, image_short_px: float, image_gsd: float, prep_gsd: float) -> float:
+def fine_factor(conf: QueryConf, image_short_px: float, image_gsd: float, prep_gsd: float,
+                prefer: Optional[float] = None) -> float:
     """Upsampling of frame and tile regions for fine matching: so the frame's own short side
     (not the rotated canvas: 45 degrees would halve it) reaches `fine_min_px`, never finer than
-    the frame's own pixels, in quarter-octave steps so tile features serve many frames."""
+    the frame's own pixels, in quarter-octave steps so tile features serve many frames. `prefer`
+    (the scale the previous frame used) wins while the ideal stays within a quarter octave of it:
+    a flight's altitude drifts slowly, and each new scale recomputes every tile's features."""
     short = image_short_px * image_gsd / prep_gsd
-    f = min(conf.fine_max_up, max(1.0, conf.fine_min_px / max(short, 1)), prep_gsd / image_gsd)
+    cap = min(conf.fine_max_up, prep_gsd / image_gsd)
+    f = min(cap, max(1.0, conf.fine_min_px / max(short, 1)))
+    if prefer is not None and 1.0 <= prefer <= cap and abs(math.log2(f / prefer)) <= 0.25:
+        return float(prefer)
     return float(2 ** (math.floor(4 * math.log2(max(f, 1.0)) + 1e-9) / 4))
 
 
@@ -146,6 +152,7 @@ class Verifier:
         self.pack, self.tiles, self.matcher = pack, tiles, matcher
         self.policy, self.conf, self.head, self.stride = policy, conf, head, stride
         self.tile_px = int(pack.tile_px)
+        self.last_scale: Optional[float] = None  # fine scale of the previous frame
 
     def world(self, tile: int, px) -> tuple[float, float]:
         return localize.tile_to_world(self.pack.spec(tile).transform, px)
@@ -163,7 +170,8 @@ class Verifier:
             top.xy = self.world(top.tile, top.center_px)
             top.score, top.factor = top.retrieval, hyp.factor
             return [top]
-        f = fine_factor(c, min(image.shape[:2]), image_gsd, prep.gsd)
+        f = fine_factor(c, min(image.shape[:2]), image_gsd, prep.gsd, self.last_scale)
+        self.last_scale = f
         with timer("fine"):
             prep_f = prep if f == 1 else prepare.prepare(image, image_gsd, prep.level, prep.gsd / f,
                                                          prep.yaw_deg, rectify)

@@ -55,7 +55,8 @@ class Retriever:
         reach = (radius + (alt_m or 0.0) * np.tan(np.radians(self.conf.search_tilt_deg))
                  + self.half_diag)
         d = np.hypot(self.centres[:, 0] - xy[0], self.centres[:, 1] - xy[1])
-        return np.flatnonzero(d <= reach)
+        ids = np.flatnonzero(d <= reach)
+        return ids[np.argsort(d[ids], kind="stable")]  # nearest first
 
     def describe(self, prep: prepare.Prepared) -> FrameQuery:
         from mapdb import extract
@@ -81,15 +82,15 @@ class Retriever:
     def search(self, q: FrameQuery, level: int, top_k: int,
                near: Optional[Sequence[int]] = None) -> list[Candidate]:
         """Candidates of `level` by global descriptor, as many as re-ranking wants. With `near`
-        (tile ids, e.g. around a predicted position) only those, without the index."""
+        (tile ids around a predicted position, nearest first) those of the level in that order:
+        the tile most centred on the prediction holds the frame best, and consecutive frames
+        keep it (its fine features are cached)."""
         c = self.conf
         m = max(top_k, c.rerank_m if c.rerank == "dense" else 0)
         if near is None:
             return self._search(q, level, m)
         ids = np.asarray([t for t in near if self.tile_levels[t] == level], np.int64)
-        sims = self.index_similarity(q, ids)
-        order = np.argsort(-sims, kind="stable")
-        return [Candidate(int(ids[i]), float(sims[i])) for i in order]
+        return [Candidate(int(t), float(s)) for t, s in zip(ids, self.index_similarity(q, ids))]
 
     def rerank(self, q: FrameQuery, cands: list[Candidate]) -> list[Candidate]:
         """Candidates ordered by region-level dense similarity ('dense'), else as they are."""
