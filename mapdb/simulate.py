@@ -259,8 +259,35 @@ def ground_hits(rays: np.ndarray, pose: Pose, jac: np.ndarray,
     return pose.x + (x - pose.x) * t, pose.y + (y - pose.y) * t
 
 
+@dataclass(frozen=True)
+class Warp:
+    """A smooth displacement of the world between the map and the flight: two orthophotos of
+    different dates never agree exactly (LEVIR-CD pairs within ~2 px, NAIP within 0.5 px),
+    and the disagreement varies slowly across the image. A sum of `N_WAVES` plane waves per
+    axis with random directions and phases; RMS `rms_m` metres, wavelengths around
+    `wavelength_m`."""
+
+    rms_m: float
+    wavelength_m: float
+    seed: int = 0
+    N_WAVES = 4
+
+    def offsets(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        rng = np.random.default_rng([self.seed, 7])
+        out = []
+        for _ in range(2):
+            d = np.zeros(np.shape(x))
+            for _ in range(self.N_WAVES):
+                a = rng.uniform(0, 2 * np.pi)
+                lam = self.wavelength_m * rng.uniform(0.7, 1.4)
+                d += np.sin(2 * np.pi * (np.cos(a) * x + np.sin(a) * y) / lam
+                            + rng.uniform(0, 2 * np.pi))
+            out.append(d * self.rms_m * np.sqrt(2.0 / self.N_WAVES))
+        return out[0], out[1]
+
+
 def source_pixels(src, work_crs, pose: Pose, camera: Camera, exact: bool = False,
-                  terrain=None) -> tuple[np.ndarray, np.ndarray]:
+                  terrain=None, warp: Optional[Warp] = None) -> tuple[np.ndarray, np.ndarray]:
     """(cols, rows) float64 (H, W): source-raster pixel coordinates (rasterio convention, pixel
     (0, 0)'s upper-left corner at 0, 0) seen by each output pixel centre.
 
@@ -290,6 +317,9 @@ def source_pixels(src, work_crs, pose: Pose, camera: Camera, exact: bool = False
         v1 = min(v0 + _STRIP, h)
         uu, vv = np.meshgrid(u_all, np.arange(v0, v1, dtype=float))
         gx, gy = _ground_xy(camera, pose, jac, uu, vv, terrain)
+        if warp is not None:  # the world at flight time sits slightly elsewhere on the map
+            dx, dy = warp.offsets(gx, gy)
+            gx, gy = gx + dx, gy + dy
         sx, sy = (gx, gy) if reproject is None else reproject(gx, gy)
         cols[v0:v1], rows[v0:v1] = inv @ (sx, sy)
     return cols, rows
@@ -322,13 +352,13 @@ def _stretch(src) -> Optional[tuple[float, float]]:
 
 def render_frame(src, work_crs, pose: Pose, camera: Camera,
                  stretch: Optional[tuple[float, float]] = None,
-                 terrain=None) -> tuple[Optional[np.ndarray], str]:
+                 terrain=None, warp: Optional[Warp] = None) -> tuple[Optional[np.ndarray], str]:
     """(image (H, W, 3) float32 RGB in DN 0..255, '') or (None, reason) for a pose whose footprint
     leaves the raster ('outside') or is more than MAX_INVALID nodata ('nodata')."""
     from rasterio.enums import Resampling
     from rasterio.windows import Window
 
-    cols, rows = source_pixels(src, work_crs, pose, camera, terrain=terrain)
+    cols, rows = source_pixels(src, work_crs, pose, camera, terrain=terrain, warp=warp)
     if not (np.isfinite(cols).all() and np.isfinite(rows).all()) or cols.min() < 0 \
             or rows.min() < 0 or cols.max() > src.width or rows.max() > src.height:
         return None, "outside"
@@ -665,7 +695,8 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
              distortion_k1: float = 0.0, appearance: Optional[dict] = None,
              jpeg_quality: Union[int, Tuple[int, int]] = JPEG_QUALITY,
              margin_m: Optional[float] = None, attitude_noise_deg: float = 0.0,
-             dem: Optional[Path] = None, dem_scale: float = 1.0) -> Path:
+             dem: Optional[Path] = None, dem_scale: float = 1.0, warp_m: float = 0.0,
+             warp_wavelength_m: float = 200.0) -> Path:
     """Render a flight over `geotiff` into `out_dir` (JPEG frames + flight.csv); returns the CSV.
 
     pattern: 'straight' (one leg across the area through its centre, seed-random direction),
@@ -685,6 +716,9 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
     jpeg_quality: one value or an inclusive (min, max) range drawn per frame (default 70-95).
     attitude_noise_deg: the logged roll_deg / pitch_deg are the rendered ones plus Gaussian noise
       of this sigma (true_roll_deg / true_pitch_deg keep the truth): a gimbal or autopilot log.
+    warp_m / warp_wavelength_m: the flight-time imagery is displaced by a smooth random field of
+      this RMS (metres) and wavelength (`Warp`): the misregistration between two dates' maps.
+      The truth stays the camera's true position on the map.
     dem: render over this terrain (any CRS; heights in metres x dem_scale): alt_m is then the
       height above the terrain vertically below the camera, every pixel's ray meets the relief,
       and alt_amsl_m (the camera's height in the DEM's datum) is written too.
@@ -714,6 +748,9 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
     _check(length_m is None or length_m >= 0, f"length_m={length_m}: must be >= 0")
     _check(margin_m is None or margin_m >= 0, f"margin_m={margin_m}: must be >= 0")
     _check(0 <= attitude_noise_deg <= 10, f"attitude_noise_deg={attitude_noise_deg}: use 0..10")
+    _check(0 <= warp_m <= 100 and warp_wavelength_m > 0, "warp_m must be in 0..100 m and "
+           "warp_wavelength_m positive")
+    warp = Warp(warp_m, warp_wavelength_m, seed) if warp_m > 0 else None
     ranges = _appearance_ranges(appearance)
     camera = Camera(int(size[0]), int(size[1]), float(hfov_deg), float(distortion_k1))
 
@@ -780,7 +817,7 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
                                           math.cos(math.radians(track_az[i]))])
             yaw = float((math.degrees(math.atan2(e, nn)) + heading_noise[i]) % 360.0)
             pose = Pose(x, y, float(alt[i]), yaw, float(tilts[i, 0]), float(tilts[i, 1]))
-            img, reason = render_frame(src, work, pose, camera, stretch, terrain)
+            img, reason = render_frame(src, work, pose, camera, stretch, terrain, warp)
             if img is None:
                 skipped["nodata" if reason.startswith("nodata") else "outside"] += 1
                 logger.debug("pose %d not rendered: %s", i, reason)

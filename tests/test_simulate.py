@@ -368,3 +368,31 @@ def test_fitted_reprojection_matches_pyproj(make_geotiff):
         exact = source_pixels(src, work, pose, cam, exact=True)
         fast = source_pixels(src, work, pose, cam)
     assert np.abs(exact[0] - fast[0]).max() < 1e-3 and np.abs(exact[1] - fast[1]).max() < 1e-3
+
+
+def test_date_warp_is_smooth_seeded_and_moves_only_the_imagery(tmp_path, make_geotiff):
+    """The misregistration between two dates: a smooth field of the asked RMS, the same for a
+    seed; the flight's truth (the camera on the map) does not move with it."""
+    import csv
+
+    from mapdb.simulate import Warp, simulate
+
+    w = Warp(1.5, 300.0, seed=4)
+    x, y = np.meshgrid(np.linspace(0, 3000, 120), np.linspace(0, 3000, 120))
+    dx, dy = w.offsets(x, y)
+    assert np.sqrt((dx ** 2).mean()) == pytest.approx(1.5, rel=0.35)
+    step = 3000 / 119
+    slope = Warp.N_WAVES * 1.5 * np.sqrt(2 / Warp.N_WAVES) * 2 * np.pi / (0.7 * 300)
+    assert np.abs(np.diff(dx, axis=1)).max() <= slope * step  # smooth: no wave shorter than 0.7 L
+    assert np.array_equal(w.offsets(x, y)[0], dx) and not np.array_equal(
+        Warp(1.5, 300.0, seed=5).offsets(x, y)[0], dx)
+    m = make_geotiff(size=(600, 600), res=0.5)
+    kw = dict(pattern="straight", n_frames=2, alt_m=40.0, size=(96, 72), tilt_deg=0.0, seed=2,
+              appearance={})
+    plain = simulate(m, tmp_path / "plain", **kw)
+    warped = simulate(m, tmp_path / "warped", warp_m=3.0, warp_wavelength_m=80.0, **kw)
+    a, b = list(csv.DictReader(open(plain))), list(csv.DictReader(open(warped)))
+    assert [(r["lat"], r["lon"]) for r in a] == [(r["lat"], r["lon"]) for r in b]
+    ia = cv2.imread(str(plain.parent / a[0]["image"])).astype(float)
+    ib = cv2.imread(str(warped.parent / b[0]["image"])).astype(float)
+    assert np.abs(ia - ib).mean() > 1.0  # the pixels did move

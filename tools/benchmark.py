@@ -103,9 +103,10 @@ def _levir_flight(src: Path, n: int, seed: int) -> dict:
 
 def _naip_flight(n: int, seed: int) -> dict:
     # 1000-1400 m AGL: 1.15-1.62 km x 0.87-1.21 km footprints (1.8-2.5 m/px) inside the
-    # 4.67 x 3.6 km image; the path keeps the footprint radius from the edge.
+    # 4.67 x 3.6 km image; the path keeps the footprint radius from the edge. 30 m/s: a fixed
+    # wing (the frame times follow; the track drops its lock over gaps above max_gap_s).
     return dict(pattern="lawnmower", n_frames=n, length_m=5000.0, alt_m=(1000.0, 1400.0),
-                hfov_deg=60.0, size=(640, 480), seed=seed, tilt_deg=0.0)
+                hfov_deg=60.0, size=(640, 480), seed=seed, tilt_deg=0.0, speed_mps=30.0)
 
 
 def _tilted(flight: dict, tilt: float, noise: float = 0.5, **kw) -> dict:

@@ -5,8 +5,9 @@
 Only the bundled synthetic village is used (the benchmark flights are never seen). Two kinds of
 samples, each an accepted fix: its features (`mapdb.query.confidence.FEATURES`) and whether it
 lies within 25 m of the truth:
-- inside: a pack of one season, flights rendered from the other over the same place (some with
-  small frames and heavy haze, blur and noise, so that right fixes with few inliers occur);
+- inside: a pack of one season, flights rendered from the other over the same place, displaced
+  by the smooth date-to-date warp of tools/calibrate_pose.py (some with small frames and heavy
+  haze, blur and noise, so that right fixes with few inliers occur);
 - outside: a pack of the village's western part only, flights over its eastern part, which the
   pack does not hold: every fix there is wrong. They teach what chance matches look like.
 Acceptance is relaxed so that weak fixes occur at all (at least `RELAXED_INLIERS` inliers, twice
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import sys
 import time
@@ -33,6 +35,7 @@ RELAXED_INLIERS = 6
 SUCCESS_M = 25.0
 WRONG_SHARE = 0.15
 WEST = 0.55  # the "outside" pack holds the western 55 % of the village
+DATE_WARP = {"warp_m": 1.0, "warp_wavelength_m": 400.0}  # as tools/calibrate_pose.py
 
 
 def crop(src_path: Path, dst: Path, col0: float, col1: float) -> Path:
@@ -64,7 +67,7 @@ def flights(frames: int, root: Path, sample: Path) -> list[dict]:
             out.append(dict(kind="inside", pack=pack, map=sample / f"sample_{world}.tif",
                             name=f"in-{world}-{int(alt[0])}", sim=dict(
                                 pattern="random", n_frames=frames, alt_m=alt, hfov_deg=60.0,
-                                size=(640, 480), tilt_deg=3.0,
+                                size=(640, 480), tilt_deg=3.0, **DATE_WARP,
                                 seed=seed + 10 * (pack == "autumn"))))
     # harder ones: small frames, heavy haze / blur / noise, so right fixes with few inliers occur
     hard = dict(gain=(0.6, 1.4), white_balance=(0.85, 1.15), haze=(0.2, 0.55), blur=(1.0, 2.5),
@@ -74,7 +77,7 @@ def flights(frames: int, root: Path, sample: Path) -> list[dict]:
             out.append(dict(kind="inside", pack=pack, map=sample / f"sample_{world}.tif",
                             name=f"hard-{world}-{int(alt[0])}", sim=dict(
                                 pattern="random", n_frames=frames, alt_m=alt, hfov_deg=60.0,
-                                size=(320, 240), tilt_deg=3.0, appearance=hard,
+                                size=(320, 240), tilt_deg=3.0, appearance=hard, **DATE_WARP,
                                 seed=seed + 10 * (pack == "autumn"))))
     for alt, seed in (((60.0, 90.0), 41), ((80.0, 120.0), 42)):  # the east part is narrow
         for pack, world in (("west-summer", "autumn"), ("west-autumn", "summer")):
@@ -122,7 +125,9 @@ def main(argv=None) -> dict:
     relaxed = {"min_inliers": RELAXED_INLIERS, "distinct_ratio": 1.0, "independent": True}
     rows = []
     for f in flights(args.frames, root, SAMPLE):
-        d = root / "flights" / f"{f['name']}-{f['pack']}"
+        key = hashlib.sha256(json.dumps(f["sim"], sort_keys=True, default=str).encode()
+                             ).hexdigest()[:8]
+        d = root / "flights" / f"{f['name']}-{f['pack']}-{key}"  # new settings, new rendering
         if not (d / ".complete").is_file():
             simulate(f["map"], d, overwrite=True, **f["sim"])
             (d / ".complete").write_text("ok\n")

@@ -9,10 +9,15 @@ then reported on the benchmark by tools/benchmark.py.
 What is fitted:
 - `pose_inflation` (kappa): cross-date matching errors are correlated (shadows, blur, seasonal
   texture), so N correspondences carry less information than N independent ones and the
-  reprojection-based covariance is too small. kappa is the robust scale of the tilt errors in
-  units of their predicted sigma, from poses solved *without* any attitude prior: kappa = 1.4826
-  x median(|z|), z = (estimated - true roll or pitch) / sigma. The pose then weighs its
-  residuals at sigma x kappa against the attitude prior.
+  reprojection-based covariance is too small. kappa scales the predicted tilt covariance of
+  poses solved *without* any attitude prior until their 95 % ellipse holds 95 % of the true
+  tilts: kappa^2 = q95(d^2) / 5.991, d^2 = (roll error / sigma)^2 + (pitch error / sigma)^2. A
+  navigation filter is hurt by the tails, so the tails set it (the median-based value is
+  reported beside it). The pose then weighs its residuals at sigma x kappa against the
+  attitude prior.
+- The frames are rendered from a world displaced by a smooth 1 m RMS warp (DATE_WARP): the
+  sample maps of two seasons are co-registered exactly, real maps of two dates are not (LEVIR-CD
+  within ~2 px), and that disagreement is exactly what a pose misreads as tilt.
 - With kappa set, the 95 % position ellipses are checked: the fraction of fixes whose true
   position lies inside (Mahalanobis d^2 < 5.991), with a logged attitude (noise 1 deg, trusted
   at 1 deg) and without one (nadir prior).
@@ -21,6 +26,7 @@ What is fitted:
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import sys
@@ -32,6 +38,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 WORK = REPO / "out" / "calibration"
 CHI2_95_2D = 5.991
+# Two real orthophotos of different dates disagree by a smooth warp (LEVIR-CD pairs are
+# co-registered within ~2 px = 1 m; the sample maps agree exactly): the flights are rendered
+# from a warped world so the calibration sees what cross-date matching sees.
+DATE_WARP = {"warp_m": 1.0, "warp_wavelength_m": 400.0}
 
 
 def flights(frames: int) -> list[dict]:
@@ -44,7 +54,7 @@ def flights(frames: int) -> list[dict]:
             out.append(dict(pack=pack, world=world, name=f"{world}-{int(alt[0])}-{seed}",
                             sim=dict(pattern="random", n_frames=frames, alt_m=alt, hfov_deg=60.0,
                                      size=(640, 480), seed=seed + 10 * (pack == "autumn"),
-                                     tilt_deg=4.0, attitude_noise_deg=1.0)))
+                                     tilt_deg=4.0, attitude_noise_deg=1.0, **DATE_WARP)))
     return out
 
 
@@ -61,7 +71,8 @@ def ensure(work: Path, frames: int) -> tuple[dict, list]:
         packs[season] = p
     runs = []
     for f in flights(frames):
-        d = work / "flights" / f"{f['name']}-{f['pack']}"
+        key = hashlib.sha256(json.dumps(f["sim"], sort_keys=True).encode()).hexdigest()[:8]
+        d = work / "flights" / f"{f['name']}-{f['pack']}-{key}"  # new settings, new rendering
         csv_path = d / "flight.csv"
         if not (d / ".complete").is_file():
             simulate(SAMPLE / f"sample_{f['world']}.tif", d, overwrite=True, **f["sim"])
@@ -143,16 +154,20 @@ def main(argv=None) -> dict:
     packs, runs = ensure(args.workdir, args.frames)
     # 1. kappa from poses without any attitude prior
     free = {"pose_inflation": 1.0, "free_tilt_sigma_deg": 90.0}
-    z = []
+    d2 = []
     for f, csv_path in runs:
         for r in collect(packs[f["pack"]], csv_path, free, with_attitude=False):
-            z += [r["droll"] / r["sroll"], r["dpitch"] / r["spitch"]]
-    z = np.array(z)
-    kappa = float(1.4826 * np.median(np.abs(z)))
-    print(f"kappa = {kappa:.2f} from {len(z) // 2} poses", file=sys.stderr)
+            d2.append((r["droll"] / r["sroll"]) ** 2 + (r["dpitch"] / r["spitch"]) ** 2)
+    d2 = np.array(d2)
+    # the 95 % tilt ellipse must hold 95 % of the tilts: the tails matter, not the median
+    kappa = float(np.sqrt(np.quantile(d2, 0.95) / CHI2_95_2D))
+    kappa_median = float(np.sqrt(np.median(d2) / 1.386))  # chi-square(2) median, for reference
+    print(f"kappa = {kappa:.2f} (median-based {kappa_median:.2f}) from {len(d2)} poses",
+          file=sys.stderr)
     # 2. position ellipses with kappa, with and without a logged attitude
     conf = {"pose_inflation": max(1.0, round(kappa, 1))}
-    report = {"kappa": kappa, "pose_inflation": conf["pose_inflation"], "n_poses": len(z) // 2}
+    report = {"kappa": kappa, "kappa_median": kappa_median,
+              "pose_inflation": conf["pose_inflation"], "n_poses": len(d2)}
     for label, att in (("logged attitude (1 deg noise)", True), ("no attitude", False)):
         rows = []
         for f, csv_path in runs:

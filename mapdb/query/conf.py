@@ -66,7 +66,7 @@ class QueryConf(Conf):
                                        min=0, min_open=True)
     free_tilt_sigma_deg: float = option(3.0, "without a logged attitude: 1-sigma of the camera's "
                                         "tilt from nadir, degrees", min=0, min_open=True)
-    pose_inflation: float = option(2.1, "reprojection residuals are worth this much less than "
+    pose_inflation: float = option(6.1, "reprojection residuals are worth this much less than "
                                    "independent ones (correlated matching errors); calibrated",
                                    min=1)
     max_alt_err: float = option(0.3, "refuse a fix whose camera height differs from the logged "
