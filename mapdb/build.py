@@ -26,12 +26,13 @@ import numpy as np
 
 from mapdb import __version__
 from mapdb.errors import InputError, PackError, PackExistsError
-from mapdb.outputs import check_outputs, write_error
+from mapdb.outputs import check_outputs, reserve, write_error
 from mapdb.types import Tile
 
 logger = logging.getLogger(__name__)
 
 JPEG_QUALITY = 90  # tile imagery; fine matching at 0.5 m/px is insensitive above ~85
+RESERVE_MARGIN = 1 << 20  # bytes beyond a batch's own that must be writable before it is written
 
 
 def partial_path(pack: Path) -> Path:
@@ -120,7 +121,10 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
 
     pack = Path(pack)
     inputs = [Path(p) for p in inputs]
-    check_outputs({"-o": pack}, inputs, overwrite=overwrite, error=PackError,
+    # the partial file of an interrupted build is resumed, so it may exist
+    check_outputs({"-o": pack, "-o (partial)": partial_path(pack)},
+                  inputs + [Path(p) for p in (dem, weights) if p is not None],
+                  overwrite=overwrite, keep=["-o (partial)"], error=PackError,
                   exists_error=PackExistsError)
     if tile_px < 64 or tile_px % 32:
         raise InputError(f"--tile-px must be a multiple of 32 and >= 64, got {tile_px}")
@@ -234,8 +238,11 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     update = {"created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
               "counts": {"tiles": n, "candidates": len(specs), "skipped_invalid": len(specs) - n},
               "index": {"kind": faiss_index.index_kind(idx), "ntotal": int(idx.ntotal)}}
+    index_bytes = faiss_index.serialize(idx)
     try:
-        writer.finalize(update, faiss_index.serialize(idx), faiss_index.index_kind(idx))
+        reserve(part, int(index_bytes.nbytes) + 2 * len(json.dumps(manifest, default=str))
+                + RESERVE_MARGIN)
+        writer.finalize(update, index_bytes, faiss_index.index_kind(idx))
     except OSError as exc:
         writer.close()
         raise write_error(exc, part) from None
@@ -280,7 +287,7 @@ def _write_batch(writer, model, batch: list[tuple[int, Tile]], crs, device: str,
     tiles = [t for _, t in batch]
     feats = extract.extract_batch(model, np.stack([t.array for t in tiles]), device=device)
     t = [tl.transform for tl in tiles]
-    writer.append({
+    batch = {
         "transform": np.array([[a.a, a.b, a.c, a.d, a.e, a.f] for a in t], np.float64),
         "bounds": np.array([tl.spec.bounds for tl in tiles], np.float64),
         "lonlat": np.stack([geo.tile_lonlat_polygon(tl.spec, crs) for tl in tiles]).astype(np.float64),
@@ -294,7 +301,13 @@ def _write_batch(writer, model, batch: list[tuple[int, Tile]], crs, device: str,
         "jpeg": [encode_jpeg(tl.array, quality) for tl in tiles],
         "mask": np.stack([tl.mask for tl in tiles]),
         **({} if dem is None else {"height": _heights(dem, crs, tiles)}),
-    })
+    }
+    # A full disk must stop the build between batches: a failed HDF5 write leaves a file that
+    # neither closes nor reopens. Compressed rows take at most their raw size; the margin covers
+    # the partly filled chunks rewritten and the metadata.
+    raw = sum(np.asarray(v).nbytes for k, v in batch.items() if k != "jpeg")
+    reserve(writer.path, int(1.25 * (raw + sum(map(len, batch["jpeg"])))) + RESERVE_MARGIN)
+    writer.append(batch)
 
 
 def _heights(dem, crs, tiles: list[Tile]) -> np.ndarray:

@@ -32,15 +32,27 @@ def configure_logging(verbosity: int) -> None:
 
 
 RESUME_HINT = "the partial output is kept; run the same command again to resume"
+NOTHING_WRITTEN = "nothing was written; run the same command again"
 
 
 def _sigterm(signum, frame):  # a service manager's stop is an interruption like Ctrl-C
     raise KeyboardInterrupt
 
 
-def clean_errors(fn=None, *, interrupted: str = RESUME_HINT):
+def _exit_now(message: str) -> None:
+    """Print the error line and end without the exit handlers: HDF5's would try again to flush
+    a file whose write failed, and crash (the committed batches are already on disk)."""
+    import os
+
+    click.echo(f"Error: {message}", err=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(1)
+
+
+def clean_errors(fn=None, *, interrupted: str = NOTHING_WRITTEN):
     """Turn library errors into one clean line and a non-zero exit; Ctrl-C and SIGTERM into
-    exit 130 with `interrupted` (what was kept and how to go on)."""
+    exit 130 with `interrupted` (what was kept and how to go on: true for that command)."""
     if fn is None:
         return functools.partial(clean_errors, interrupted=interrupted)
 
@@ -50,6 +62,10 @@ def clean_errors(fn=None, *, interrupted: str = RESUME_HINT):
         try:
             return fn(*args, **kwargs)
         except MapdbError as exc:
+            from mapdb.outputs import hdf5_unclosable
+
+            if hdf5_unclosable() and _Program.as_program:
+                _exit_now(str(exc))
             raise click.ClickException(str(exc)) from None
         except KeyboardInterrupt:
             click.echo(f"interrupted: {interrupted}", err=True)
@@ -58,6 +74,18 @@ def clean_errors(fn=None, *, interrupted: str = RESUME_HINT):
             signal.signal(signal.SIGTERM, previous)
 
     return wrapper
+
+
+class _Program(click.Group):
+    """The group; remembers whether it runs as the program (args from the command line, as
+    `mapdb` and `python -m mapdb` do) or is invoked by a caller (a test's CliRunner passes args),
+    whose process must never be ended early."""
+
+    as_program = False
+
+    def main(self, args=None, *a, **kw):
+        _Program.as_program = args is None
+        return super().main(args, *a, **kw)
 
 
 def _floats(text: str | None) -> list[float] | None:
@@ -89,13 +117,15 @@ threads_opt = click.option("--threads", type=click.IntRange(min=1), default=None
 overwrite_opt = click.option("--overwrite", is_flag=True, help="Replace an existing output.")
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=_Program, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("-v", "--verbose", count=True, help="More logging (-vv for debug).")
 @click.option("-q", "--quiet", count=True, help="Less logging.")
 @click.version_option(__version__, prog_name="mapdb")
 def main(verbose: int, quiet: int) -> None:
     """mapdb: offline map packs and visual localization for GNSS-denied drones."""
     configure_logging(1 + verbose - quiet)
+    if hasattr(signal, "SIGXFSZ"):  # a file size limit (ulimit -f) is a write error, not a kill
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 
 
 @main.command()
@@ -127,7 +157,7 @@ def main(verbose: int, quiet: int) -> None:
 @threads_opt
 @device_opt
 @overwrite_opt
-@clean_errors
+@clean_errors(interrupted=RESUME_HINT)
 def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, weights, index_kind,
           batch_size, dem, dem_scale, threads, device, overwrite):
     """Build a pack from GeoTIFF mosaics (or VRTs).
@@ -145,6 +175,17 @@ def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, we
                     index=index_kind, batch_size=batch_size, threads=threads, device=device,
                     overwrite=overwrite, dem=dem, dem_scale=dem_scale)
     click.echo(format_info(info(out)))
+
+
+def _conf_file(text: str | None, outputs: dict) -> None:
+    """A --conf file is an input too: no output may replace it."""
+    if text is not None and not text.lstrip().startswith("{"):
+        from mapdb.outputs import check_not_inputs
+
+        try:
+            check_not_inputs(outputs, [Path(text)])
+        except MapdbError as exc:
+            raise click.ClickException(str(exc)) from None
 
 
 def _conf_option(text: str | None) -> dict:
@@ -305,6 +346,8 @@ def query(pack, flight, fixes, geojson, kml, gpx, top_k, gsd, min_inliers, rotat
                                       weights=weights).items() if v is not None}
     if independent:
         options["independent"] = True
+    _conf_file(conf_text, {"-o": fixes, "--geojson": geojson, "--kml": kml, "--gpx": gpx,
+                           "--track": track_path})
     conf = QueryConf.from_dict({**_conf_option(conf_text), **options})
     prior = StartPrior.parse(prior_text) if prior_text else None
     result = run_query(pack, flight, fixes, geojson=geojson, kml=kml, gpx=gpx, conf=conf,
@@ -423,6 +466,8 @@ def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
     from mapdb.query import QueryConf
 
     options = {k: v for k, v in dict(top_k=top_k, weights=weights).items() if v is not None}
+    _conf_file(conf_text, {"--fixes": fixes, "--geojson": geojson, "--kml": kml, "--gpx": gpx,
+                           "--stats": stats_path})
     conf = QueryConf.from_dict({**_conf_option(conf_text), **options})
     mav = None
     if mavlink_address is not None:
@@ -449,7 +494,7 @@ def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
               help="Directory for track, CDF and error-along-track plots.")
 @click.option("--map", "map_path", type=click.Path(path_type=Path), default=None,
               help="GeoTIFF or pack to draw under the tracks.")
-@clean_errors
+@clean_errors(interrupted="the results are incomplete; run the same command again")
 def eval_cmd(fixes, flights, json_out, plots, map_path):
     """Score FIXES (fixes.csv) against the ground truth of FLIGHT (folder or CSV).
 
@@ -485,7 +530,7 @@ def eval_cmd(fixes, flights, json_out, plots, map_path):
 @click.option("--dem-scale", type=click.FloatRange(min=0, min_open=True), default=1.0,
               show_default=True, help="Multiply DEM values by this to get metres.")
 @overwrite_opt
-@clean_errors
+@clean_errors(interrupted="the frames rendered so far were removed; run the same command again")
 def simulate(geotiff, out_dir, pattern, length_m, n_frames, alt_m, hfov, size, seed, tilt_deg,
              attitude_noise, dem, dem_scale, overwrite):
     """Render the frames a downward camera would see over GEOTIFF, with ground truth.
@@ -552,7 +597,7 @@ def weights():
 @click.option("-o", "--workdir", type=click.Path(path_type=Path), default=Path("demo_out"),
               show_default=True, help="Where the sample pack, flight and fixes go.")
 @threads_opt
-@clean_errors
+@clean_errors(interrupted="run the same command again to start the demo over")
 def demo(workdir, threads):
     """Build a pack from the bundled sample maps, fly a simulated flight over it, localize and score it."""
     from mapdb.demo import run_demo

@@ -28,14 +28,22 @@ def sample_paths() -> tuple[Path, Path]:
 def run_demo(workdir: Path, threads: Optional[int] = None, echo: Callable = print,
              n_frames: int = 20) -> dict:
     from mapdb.build import build
+    from mapdb.errors import InputError
     from mapdb.evaluate import evaluate_files, format_metrics
     from mapdb.pack import format_info, info
     from mapdb.query import format_summary, query
     from mapdb.simulate import simulate
 
+    from mapdb.outputs import check_outputs
+
     workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
     map_a, map_b = sample_paths()
+    check_outputs({"-o": workdir}, [map_a, map_b], folders={"-o": [
+        "sample.h5", "fixes.csv", "track.geojson", "metrics.json", "flight"]})
+    try:
+        workdir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"-o {workdir}: {exc.strerror or exc}; choose another folder") from None
     pack = workdir / "sample.h5"
     echo(f"1/4 build {pack} from {map_a.name}")
     build([map_a], pack, overwrite=True, threads=threads)

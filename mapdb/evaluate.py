@@ -87,21 +87,28 @@ def read_fixes(path: PathLike) -> list[dict]:
     if not path.is_file():
         raise InputError(f"{path}: fixes file not found; write one with "
                          "`mapdb query PACK FLIGHT -o FIXES`")
-    with open(path, newline="", encoding="utf-8") as f:
-        reader = csv.DictReader(f)
-        cols = reader.fieldnames or []
-        missing = [c for c in REQUIRED_COLUMNS if c not in cols]
-        if missing:
-            raise InputError(f"{path}: not a fixes.csv (missing column(s) {', '.join(missing)}); "
-                             "write one with `mapdb query`")
-        return [_parse_row(r, path, i + 2) for i, r in enumerate(reader)]
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as f:  # Excel writes a BOM
+            reader = csv.DictReader(f)
+            cols = [c.strip() for c in reader.fieldnames or []]
+            reader.fieldnames = cols
+            missing = [c for c in REQUIRED_COLUMNS if c not in cols]
+            if missing:
+                raise InputError(f"{path}: not a fixes.csv (missing column(s) "
+                                 f"{', '.join(missing)}); write one with `mapdb query`")
+            return [_parse_row(r, path, i + 2) for i, r in enumerate(reader)]
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not UTF-8 text; is this a mapdb fixes.csv?") from None
+    except csv.Error as exc:
+        raise InputError(f"{path}: not a CSV file ({exc}); is this a mapdb fixes.csv?") from None
 
 
-def ground_truth(flight: Path) -> dict[str, tuple[float, float]]:
-    """{frame name: (lat, lon)} of the frames of a flight folder or CSV that have ground truth."""
+def ground_truth(flight: Path, frames: Optional[list] = None) -> dict[str, tuple[float, float]]:
+    """{frame name: (lat, lon)} of the frames of a flight folder or CSV that have ground truth
+    (`frames`: the flight, already read)."""
     from mapdb.flight import read_flight
 
-    frames = read_flight(Path(flight))
+    frames = read_flight(Path(flight)) if frames is None else frames
     truth = {f.name: (float(f.gt_lat), float(f.gt_lon)) for f in frames
              if f.gt_lat is not None and f.gt_lon is not None}
     if not truth:
@@ -203,7 +210,9 @@ def frame_errors(fixes: list[dict], truth: dict[str, tuple[float, float]],
             lat, lon = r.get("ground_lat"), r.get("ground_lon")
         status = str(r.get("status") or "")
         err = None
-        if status == "ok" and lat is not None and lon is not None:
+        if status == "ok" and not valid_latlon(lat, lon):
+            status = BAD_ROW  # an "ok" that says nowhere: not scored, counted
+        if status == "ok":
             az, _, d = geod.inv(gt_lon, gt_lat, lon, lat)
             err = round(float(d), 6)
         rec = dict(image=img, status=status, error_m=err, gt_lat=gt_lat, gt_lon=gt_lon,
@@ -233,6 +242,15 @@ def frame_errors(fixes: list[dict], truth: dict[str, tuple[float, float]],
     if unmatched:
         logger.debug("%d fixes rows have no ground truth and are not scored", unmatched)
     return out
+
+
+BAD_ROW = "bad_row"  # frame_errors' status of an "ok" row whose position is not a position
+
+
+def valid_latlon(lat: Optional[float], lon: Optional[float]) -> bool:
+    """A WGS84 position: both finite, |lat| <= 90, |lon| <= 180 (a fix at 0..360 is not one)."""
+    return (lat is not None and lon is not None and math.isfinite(lat) and math.isfinite(lon)
+            and -90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0)
 
 
 # ---------------------------------------------------------------------------------------- metrics
@@ -379,15 +397,26 @@ def evaluate_files(fixes_csv: PathLike, flights: list[Path], json_out: Optional[
     ground truth), per_flight {flight: metrics} when several flights are given, frames (the
     per-frame records) and plots (written PNG paths). Writes the same as JSON to `json_out`.
     """
+    from mapdb.flight import read_flight
+    from mapdb.outputs import check_not_inputs, check_outputs, write_error
+
     flights = [Path(f) for f in flights]
     if not flights:
         raise InputError("no flight given: pass the flight folder or CSV the fixes came from")
+    outputs = {"--json": json_out, "--plots": plots_dir}
+    # --json is replaced on every run (like the plots); it must not be an input or a plot
+    check_outputs(outputs, [Path(fixes_csv), *flights] + ([Path(map_path)] if map_path else []),
+                  folders={"--plots": PLOT_NAMES}, replace=["--json"],
+                  parents=["--json"])
     fixes = read_fixes(fixes_csv)
     truths, tiles = {}, {}
     merged: dict[str, tuple[float, float]] = {}
     gt_tiles: dict[str, frozenset] = {}
     for fl in flights:
-        t = ground_truth(fl)
+        frames = read_flight(fl)
+        check_not_inputs(outputs, [f.path for f in frames if f.path is not None],
+                         what="one of the flight's photos")
+        t = ground_truth(fl, frames)
         for name, ll in t.items():
             if name in merged and merged[name] != ll:
                 raise FlightError(f"{fl}: frame {name} is also in another flight with another "
@@ -404,8 +433,13 @@ def evaluate_files(fixes_csv: PathLike, flights: list[Path], json_out: Optional[
     if fixes and n_unscored == len(fixes):
         raise InputError(f"{fixes_csv}: no image name matches a frame of "
                          f"{', '.join(map(str, flights))}; are these the fixes of that flight?")
+    n_bad = sum(p["status"] == BAD_ROW for p in per_frame)
+    if n_bad:
+        logger.warning("%s: %d 'ok' row(s) with an invalid position (empty, NaN or out of range "
+                       "lat/lon) are counted as frames without a fix", fixes_csv, n_bad)
     result = metrics(per_frame, fixes)
-    result.update(fixes=str(fixes_csv), flights=[str(f) for f in flights], n_unscored=n_unscored)
+    result.update(fixes=str(fixes_csv), flights=[str(f) for f in flights], n_unscored=n_unscored,
+                  n_bad_rows=n_bad)
     if len(flights) > 1:
         per = {}
         for fl in flights:
@@ -425,10 +459,15 @@ def evaluate_files(fixes_csv: PathLike, flights: list[Path], json_out: Optional[
     result["frames"] = per_frame
     if json_out is not None:
         json_out = Path(json_out)
-        json_out.parent.mkdir(parents=True, exist_ok=True)
         tmp = json_out.with_name(json_out.name + ".tmp")
-        tmp.write_text(json.dumps(to_jsonable(result), indent=2, allow_nan=False) + "\n")
-        tmp.replace(json_out)
+        try:
+            json_out.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(to_jsonable(result), indent=2, allow_nan=False) + "\n")
+            tmp.replace(json_out)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise write_error(exc, json_out, InputError, then="run the same command again") \
+                from None
     return result
 
 
@@ -727,6 +766,9 @@ def _time_plot(per_frame: list[dict], err: np.ndarray, plt):
     return fig
 
 
+PLOT_NAMES = ("track.png", "error_cdf.png", "error_along_track.png")
+
+
 def plot(per_frame: list[dict], out_dir: PathLike,
          map_path: Optional[PathLike] = None) -> list[Path]:
     """Write track.png (estimated vs true track in metres, over the pack's or a GeoTIFF's
@@ -739,17 +781,27 @@ def plot(per_frame: list[dict], out_dir: PathLike,
     import matplotlib.pyplot as plt
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--plots {out_dir}: {exc.strerror or exc}; choose another folder") \
+            from None
     err = np.array([np.nan if p.get("error_m") is None else p["error_m"] for p in per_frame], float)
     if per_frame:
         fig = _track_plot(per_frame, err, Path(map_path) if map_path else None, plt)
     else:
         fig, ax = plt.subplots(figsize=(8.5, 8.5))
         ax.text(0.5, 0.5, "no frames", ha="center", va="center", transform=ax.transAxes)
-    paths = [_save(fig, out_dir / "track.png", plt),
-             _save(_cdf_plot(err, len(per_frame), plt), out_dir / "error_cdf.png", plt),
-             _save(_time_plot(per_frame, err, plt), out_dir / "error_along_track.png", plt)]
-    return paths
+    figs = [fig, _cdf_plot(err, len(per_frame), plt), _time_plot(per_frame, err, plt)]
+    try:
+        return [_save(f, out_dir / name, plt) for f, name in zip(figs, PLOT_NAMES)]
+    except OSError as exc:
+        from mapdb.outputs import write_error
+
+        raise write_error(exc, out_dir, InputError, then="run the same command again") from None
+    finally:
+        for f in figs:
+            plt.close(f)
 
 
 def _metre_axis(ax, which: str, top: float) -> None:

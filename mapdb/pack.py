@@ -26,7 +26,7 @@ from affine import Affine
 
 from mapdb import __version__
 from mapdb.errors import PackError
-from mapdb.outputs import check_outputs, is_enospc, write_error
+from mapdb.outputs import check_outputs, hdf5_write_failed, is_enospc, write_error
 from mapdb.types import Tile, TileSpec
 
 logger = logging.getLogger(__name__)
@@ -185,7 +185,8 @@ class PackWriter:
             f.attrs["manifest"] = dumps_manifest(manifest)
             f.attrs["state"] = "partial"
             f.flush()
-        except OSError as exc:
+        except (OSError, RuntimeError) as exc:  # h5py reports a failed flush as RuntimeError
+            hdf5_write_failed()
             if f is not None:
                 _close_quietly(f)
             raise write_error(exc, path) from None
@@ -331,7 +332,8 @@ class PackWriter:
             blob[self._blob_end:blob_stop] = np.frombuffer(b"".join(jpegs), np.uint8)
             self._f.flush()  # the rows are on disk before the commit says so
             self._commit(stop, int(cols["candidate"][-1]))
-        except OSError as exc:
+        except (OSError, RuntimeError) as exc:
+            hdf5_write_failed()
             raise write_error(exc, self.path) from None
         self.committed, self.last_candidate, self._blob_end = stop, int(cols["candidate"][-1]), \
             blob_stop
@@ -382,7 +384,8 @@ class PackWriter:
             self._f.attrs["state"] = "complete"
             self._f.flush()
             self._f.close()
-        except OSError as exc:
+        except (OSError, RuntimeError) as exc:
+            hdf5_write_failed()
             raise write_error(exc, self.path) from None
         self._manifest = final
         logger.info("finalized %s: %d tiles, %s index", self.path, self.committed, index_kind)
@@ -402,8 +405,9 @@ def _close_quietly(f: h5py.File) -> None:
     try:
         if f.id.valid:
             f.close()
-    except OSError as exc:  # e.g. the disk is still full: committed rows are already durable
-        logger.warning("closing %s: %s", f.filename, exc)
+    except (OSError, RuntimeError) as exc:  # e.g. the disk is still full: committed rows
+        hdf5_write_failed()  # are already durable
+        logger.debug("closing a pack after a failed write: %s", str(exc).splitlines()[0])
 
 
 def _attr_equal(stored: Any, expected: Any) -> bool:

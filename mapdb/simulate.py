@@ -41,6 +41,7 @@ Flight CSV (`flight.csv`, written with `mapdb.flight.write_flight_csv`), one row
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 from dataclasses import dataclass
@@ -676,15 +677,55 @@ def _truth_extras(pose: "Pose", noise: float, terrain) -> dict:
     return out
 
 
-def _prepare_out(out_dir: Path, overwrite: bool) -> None:
-    out_dir.mkdir(parents=True, exist_ok=True)
-    old = sorted(out_dir.glob("frame_*.jpg")) + ([out_dir / CSV_NAME]
-                                                 if (out_dir / CSV_NAME).exists() else [])
+def _old_flight(out_dir: Path) -> list[Path]:
+    if not out_dir.is_dir():
+        return []
+    return sorted(out_dir.glob("frame_*.jpg")) + ([out_dir / CSV_NAME]
+                                                  if (out_dir / CSV_NAME).exists() else [])
+
+
+def _check_out(out_dir: Path, inputs: list, overwrite: bool) -> None:
+    """-o checked before any work: a writable folder (made if missing), no input inside it under
+    a name the flight writes, no earlier flight there unless --overwrite."""
+    from mapdb.outputs import check_outputs
+
+    check_outputs({"-o": out_dir}, inputs, folders={"-o": [CSV_NAME]})
+    old = _old_flight(out_dir)
     if old and not overwrite:
         raise InputError(f"{out_dir}: holds a simulated flight ({len(old)} files); pass "
                          "--overwrite to replace it or choose another folder")
-    for p in old:
-        p.unlink()
+
+
+def _prepare_out(out_dir: Path) -> Optional[Path]:
+    """Make `out_dir` (returns the top folder made, None if it existed) and remove the flight
+    it holds (checked by `_check_out`)."""
+    made = None
+    if not out_dir.exists():
+        made = out_dir
+        while not made.parent.exists():
+            made = made.parent
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for p in _old_flight(out_dir):
+            p.unlink()
+    except OSError as exc:
+        raise InputError(f"-o {out_dir}: {exc.strerror or exc}; choose another folder") from None
+    return made
+
+
+def _remove_partial(out_dir: Path, written: list, made: Optional[Path]) -> None:
+    """A failed or interrupted render leaves nothing: its frames, its CSV, the folders it made."""
+    for p in written + [out_dir / CSV_NAME]:
+        with contextlib.suppress(OSError):
+            p.unlink()
+    if made is not None:
+        with contextlib.suppress(OSError):
+            d = out_dir
+            while True:
+                d.rmdir()  # only empty folders
+                if d == made:
+                    break
+                d = d.parent
 
 
 def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
@@ -750,6 +791,7 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
     _check(0 <= attitude_noise_deg <= 10, f"attitude_noise_deg={attitude_noise_deg}: use 0..10")
     _check(0 <= warp_m <= 100 and warp_wavelength_m > 0, "warp_m must be in 0..100 m and "
            "warp_wavelength_m positive")
+    _check_out(out_dir, [geotiff] + ([Path(dem)] if dem else []), overwrite)
     warp = Warp(warp_m, warp_wavelength_m, seed) if warp_m > 0 else None
     ranges = _appearance_ranges(appearance)
     camera = Camera(int(size[0]), int(size[1]), float(hfov_deg), float(distortion_k1))
@@ -808,52 +850,78 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
         logged = tilts + (rng.normal(0.0, attitude_noise_deg, (n, 2)) if attitude_noise_deg > 0
                           else 0.0)
 
-        _prepare_out(out_dir, overwrite)
-        rows, skipped = [], {"outside": 0, "nodata": 0}
-        for i in range(n):
-            x, y = float(pts[i, 0]), float(pts[i, 1])
-            jac = enu_jacobian(work, x, y)
-            e, nn = np.linalg.solve(jac, [math.sin(math.radians(track_az[i])),
-                                          math.cos(math.radians(track_az[i]))])
-            yaw = float((math.degrees(math.atan2(e, nn)) + heading_noise[i]) % 360.0)
-            pose = Pose(x, y, float(alt[i]), yaw, float(tilts[i, 0]), float(tilts[i, 1]))
-            img, reason = render_frame(src, work, pose, camera, stretch, terrain, warp)
-            if img is None:
-                skipped["nodata" if reason.startswith("nodata") else "outside"] += 1
-                logger.debug("pose %d not rendered: %s", i, reason)
-                continue
-            frng = np.random.default_rng([seed, 1, i])
-            look = draw_appearance(frng, ranges)
-            quality = int(frng.integers(q[0], q[1] + 1))
-            rgb = apply_appearance(img, look, frng)
-            name = FRAME_FMT.format(i)
-            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-                                   [cv2.IMWRITE_JPEG_QUALITY, quality])
-            if not ok:
-                raise InputError(f"{out_dir / name}: JPEG encoding failed")
-            (out_dir / name).write_bytes(buf.tobytes())
-            lon, lat = (float(v) for v in to_lonlat(x, y, work))
-            cx, cy = ground_point(work, pose, terrain=terrain)
-            clon, clat = (float(v) for v in to_lonlat(cx, cy, work))
-            t = EPOCH + timedelta(seconds=i * interval_s)
-            rows.append(dict(
-                image=name, timestamp=t.isoformat(timespec="milliseconds").replace("+00:00", "Z"),
-                alt_agl_m=round(pose.alt_m, 3), yaw_deg=round(yaw, 4),
-                hfov_deg=round(camera.hfov_deg, 6), focal_px=round(camera.focal_px, 4),
-                lat=round(lat, 9), lon=round(lon, 9), center_lat=round(clat, 9),
-                center_lon=round(clon, 9), roll_deg=round(float(logged[i, 0]), 4),
-                pitch_deg=round(float(logged[i, 1]), 4), gsd_m=round(camera.gsd(pose.alt_m), 6),
-                **_truth_extras(pose, attitude_noise_deg, terrain),
-                k1=camera.k1, **{k: round(float(v), 4) for k, v in look.items()},
-                jpeg_quality=quality,
-            ))
-    n_skip = sum(skipped.values())
-    logger.info("%s: %d frames rendered over %s (working CRS %s), %d skipped (%d outside the "
-                "imagery, %d over %.0f%% nodata)", out_dir, len(rows), geotiff.name,
-                crs_name(work), n_skip, skipped["outside"], skipped["nodata"], 100 * MAX_INVALID)
-    if not rows:
-        raise InputError(f"{geotiff}: none of the {n} planned frames lies within valid imagery; "
-                         "lower the altitude or the field of view, or use a larger map")
-    csv_path = out_dir / CSV_NAME
-    write_flight_csv(rows, csv_path)
+        made = _prepare_out(out_dir)
+        written: list[Path] = []
+        try:
+            rows, skipped = _render(src, work, camera, stretch, terrain, warp, pts, track_az,
+                                    alt, heading_noise, tilts, logged, ranges, q, seed,
+                                    interval_s, attitude_noise_deg, out_dir, written)
+            n_skip = sum(skipped.values())
+            logger.info("%s: %d frames rendered over %s (working CRS %s), %d skipped (%d "
+                        "outside the imagery, %d over %.0f%% nodata)", out_dir, len(rows),
+                        geotiff.name, crs_name(work), n_skip, skipped["outside"],
+                        skipped["nodata"], 100 * MAX_INVALID)
+            if not rows:
+                raise InputError(f"{geotiff}: none of the {n} planned frames lies within valid "
+                                 "imagery; lower the altitude or the field of view, or use a "
+                                 "larger map")
+            csv_path = out_dir / CSV_NAME
+            write_flight_csv(rows, csv_path)
+        except OSError as exc:
+            _remove_partial(out_dir, written, made)
+            raise InputError(f"-o {out_dir}: cannot write the flight "
+                             f"({exc.strerror or str(exc).splitlines()[0]}); free space or choose "
+                             "another folder") from None
+        except BaseException:
+            _remove_partial(out_dir, written, made)
+            raise
     return csv_path
+
+
+def _render(src, work, camera, stretch, terrain, warp, pts, track_az, alt, heading_noise, tilts,
+            logged, ranges, q, seed, interval_s, attitude_noise_deg, out_dir: Path,
+            written: list) -> tuple[list, dict]:
+    """Render and write every frame; `written` collects the files as they are written."""
+    from mapdb.geo import to_lonlat
+
+    n = len(pts)
+    rows, skipped = [], {"outside": 0, "nodata": 0}
+    for i in range(n):
+        x, y = float(pts[i, 0]), float(pts[i, 1])
+        jac = enu_jacobian(work, x, y)
+        e, nn = np.linalg.solve(jac, [math.sin(math.radians(track_az[i])),
+                                      math.cos(math.radians(track_az[i]))])
+        yaw = float((math.degrees(math.atan2(e, nn)) + heading_noise[i]) % 360.0)
+        pose = Pose(x, y, float(alt[i]), yaw, float(tilts[i, 0]), float(tilts[i, 1]))
+        img, reason = render_frame(src, work, pose, camera, stretch, terrain, warp)
+        if img is None:
+            skipped["nodata" if reason.startswith("nodata") else "outside"] += 1
+            logger.debug("pose %d not rendered: %s", i, reason)
+            continue
+        frng = np.random.default_rng([seed, 1, i])
+        look = draw_appearance(frng, ranges)
+        quality = int(frng.integers(q[0], q[1] + 1))
+        rgb = apply_appearance(img, look, frng)
+        name = FRAME_FMT.format(i)
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                               [cv2.IMWRITE_JPEG_QUALITY, quality])
+        if not ok:
+            raise InputError(f"{out_dir / name}: JPEG encoding failed")
+        written.append(out_dir / name)
+        (out_dir / name).write_bytes(buf.tobytes())
+        lon, lat = (float(v) for v in to_lonlat(x, y, work))
+        cx, cy = ground_point(work, pose, terrain=terrain)
+        clon, clat = (float(v) for v in to_lonlat(cx, cy, work))
+        t = EPOCH + timedelta(seconds=i * interval_s)
+        rows.append(dict(
+            image=name, timestamp=t.isoformat(timespec="milliseconds").replace("+00:00", "Z"),
+            alt_agl_m=round(pose.alt_m, 3), yaw_deg=round(yaw, 4),
+            hfov_deg=round(camera.hfov_deg, 6), focal_px=round(camera.focal_px, 4),
+            lat=round(lat, 9), lon=round(lon, 9), center_lat=round(clat, 9),
+            center_lon=round(clon, 9), roll_deg=round(float(logged[i, 0]), 4),
+            pitch_deg=round(float(logged[i, 1]), 4), gsd_m=round(camera.gsd(pose.alt_m), 6),
+            **_truth_extras(pose, attitude_noise_deg, terrain),
+            k1=camera.k1, **{k: round(float(v), 4) for k, v in look.items()},
+            jpeg_quality=quality,
+        ))
+    return rows, skipped

@@ -164,14 +164,26 @@ def export_flight(path: Path, out: Path, *, overwrite: bool = False,
                   **options: Any) -> list[Frame]:
     """`mapdb flight`: read any flight (read_flight options) and write it as a flight CSV whose
     image paths are relative to the CSV's folder; a frame's problem goes in a `problem` column."""
+    import os
+
+    from mapdb.outputs import check_not_inputs, check_outputs
+
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise FlightError(f"{out}: exists; pass --overwrite to replace it")
+    inputs = [Path(path)] + [Path(options[k]) for k in ("srt", "images", "camera")
+                             if options.get(k)]
+    check_outputs({"-o": out}, inputs, overwrite=overwrite, error=FlightError, parents=["-o"])
     frames = read_flight(Path(path), **options)
     if not frames:
         raise FlightError(f"{path}: no frames to export")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    check_not_inputs({"-o": out}, [f.path for f in frames if f.path is not None], FlightError,
+                     what="one of the flight's photos")
     rows = [frame_row(f, out.parent, problem=f.error if f.status is not None else None)
             for f in frames]
-    write_flight_csv(rows, out)
+    tmp = out.with_name(f".{out.name}.tmp")  # whole or not at all: an interruption leaves none
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        write_flight_csv(rows, tmp)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
     return frames

@@ -324,7 +324,7 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
     camera, hfov, focal_px, time_offset)."""
     from mapdb import extract
     from mapdb import flight as flights
-    from mapdb.outputs import check_outputs
+    from mapdb.outputs import check_not_inputs, check_outputs, write_error
     from mapdb.query.output import TrackWriter, utc_times, write_tracks
     from mapdb.query.track import time_order
 
@@ -332,34 +332,41 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
     fixes_path = Path(fixes_path)
     opts = dict(flight_options or {})
     inputs = [Path(pack), Path(flight)] + [Path(opts[k]) for k in ("srt", "images", "camera")
-                                           if opts.get(k)]
-    check_outputs({"-o": fixes_path, "--geojson": geojson, "--kml": kml, "--gpx": gpx,
-                   "--track": track}, inputs, overwrite=overwrite,
-                  keep=["-o", "--track"] if resume else [])
+                                           if opts.get(k)] + [conf.head, conf.weights]
+    outputs = {"-o": fixes_path, "--geojson": geojson, "--kml": kml, "--gpx": gpx,
+               "--track": track}
+    # --resume keeps fixes.csv and the track and rewrites the GeoJSON / KML / GPX from all rows
+    check_outputs(outputs, inputs, overwrite=overwrite, keep=list(outputs) if resume else [])
     extract.set_threads(threads)
     frames = time_order(flights.read_flight(Path(flight), **opts), str(flight))
+    check_not_inputs(outputs, [f.path for f in frames if f.path is not None],
+                     what="one of the flight's photos")
     loc = Localizer(pack, conf, device=device)
     loc.set_start(prior)
     t0 = time.perf_counter()
     run = 0
-    with FixWriter(fixes_path, profile, resume=resume) as writer, \
-            TrackWriter(track, loc.pack.crs, resume=resume) as tracker:
-        if writer.done:
-            logger.info("%s: resuming after %d frames", fixes_path, len(writer.done))
-        done = {f.image: f for f in writer.rows}
-        try:
-            for frame in _progress(frames, progress):
-                if frame.name in done:
-                    loc.observe(frame, done[frame.name])
-                    continue
-                fix = loc.localize(frame)
-                if not fix.ok:
-                    logger.info("%s: %s %s", frame.name, fix.status, fix.message)
-                writer.write(fix)
-                tracker.write(frame.name, loc.flight)
-                run += 1
-        finally:  # interrupted too: the tracks hold every fix made so far
-            write_tracks(writer.rows, geojson, kml, gpx, utc_times(frames))
+    try:
+        with FixWriter(fixes_path, profile, resume=resume) as writer, \
+                TrackWriter(track, loc.pack.crs, resume=resume) as tracker:
+            if writer.done:
+                logger.info("%s: resuming after %d frames", fixes_path, len(writer.done))
+            done = {f.image: f for f in writer.rows}
+            try:
+                for frame in _progress(frames, progress):
+                    if frame.name in done:
+                        loc.observe(frame, done[frame.name])
+                        continue
+                    fix = loc.localize(frame)
+                    if not fix.ok:
+                        logger.info("%s: %s %s", frame.name, fix.status, fix.message)
+                    writer.write(fix)
+                    tracker.write(frame.name, loc.flight)
+                    run += 1
+            finally:  # interrupted too: the tracks hold every fix made so far
+                write_tracks(writer.rows, geojson, kml, gpx, utc_times(frames))
+    except OSError as exc:  # a full disk: the rows written so far stay, --resume goes on
+        raise write_error(exc, Path(exc.filename) if exc.filename else fixes_path, MapdbError,
+                          then="run the same command with --resume to continue") from None
     return QueryResult(writer.rows, fixes_path, time.perf_counter() - t0, run)
 
 
