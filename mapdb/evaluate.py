@@ -427,12 +427,12 @@ def evaluate_files(fixes_csv: PathLike, flights: list[Path], json_out: Optional[
     per_frame = frame_errors(fixes, merged, gt_tiles)
     matched = set(_match_names([str(r.get("image", "")) for r in fixes], merged))
     n_unscored = sum(str(r.get("image", "")) not in matched for r in fixes)
-    if n_unscored:
-        logger.warning("%s: %d of %d rows have no ground truth in %s and are not scored",
-                       fixes_csv, n_unscored, len(fixes), ", ".join(map(str, flights)))
     if fixes and n_unscored == len(fixes):
         raise InputError(f"{fixes_csv}: no image name matches a frame of "
                          f"{', '.join(map(str, flights))}; are these the fixes of that flight?")
+    if n_unscored:
+        logger.warning("%s: %d of %d rows have no ground truth in %s and are not scored",
+                       fixes_csv, n_unscored, len(fixes), ", ".join(map(str, flights)))
     n_bad = sum(p["status"] == BAD_ROW for p in per_frame)
     if n_bad:
         logger.warning("%s: %d 'ok' row(s) with an invalid position (empty, NaN or out of range "

@@ -168,7 +168,8 @@ class World:
 
         self.root = root
         self.tif = write_map(root / "area.tif")
-        self.pack = build([self.tif], root / "area.h5", tile_px=128, batch_size=8, threads=1,
+        # the arguments of `mapdb build area.tif --tile-px 128 --batch-size 2 --threads 1`
+        self.pack = build([self.tif], root / "area.h5", tile_px=128, batch_size=2, threads=1,
                           progress=False)
         self.flight = simulate(self.tif, root / "flight", n_frames=6, alt_m=40.0,
                                size=(320, 240), tilt_deg=0.0, seed=3)
