@@ -255,3 +255,42 @@ def test_eval_json_on_a_full_disk(case_id, world, tmp_path):
     line = process_error_line(proc.returncode, err)
     assert str(out) in line and "file size limit" in line
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.fixture
+def small_fs(tmp_path):
+    """A 1.4 MB tmpfs (a real full disk, ENOSPC); grow(size) frees space. Skips where the
+    machine does not let this process mount one."""
+    import subprocess
+
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1400k", "tmpfs", str(mnt)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here (needs root / CAP_SYS_ADMIN)")
+
+    def grow(size: str) -> None:
+        subprocess.run(["mount", "-o", f"remount,size={size}", str(mnt)], check=True)
+
+    yield mnt, grow
+    subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+@pytest.mark.parametrize("case_id", ["build.writefail.small-filesystem-then-resume"])
+def test_build_on_a_full_filesystem_resumes_once_space_is_freed(case_id, world, small_fs):
+    from mapdb.build import partial_path
+
+    mnt, grow = small_fs
+    pack = mnt / "p.h5"
+    proc = mapdb_process("build", world.tif, "-o", pack, *BUILD)
+    _, err = proc.communicate(timeout=120)
+    line = process_error_line(proc.returncode, err)
+    assert line == (f"Error: no space left on device writing {partial_path(pack)}; free space and "
+                    "run the same command again to resume")
+    with h5py.File(partial_path(pack), "r") as f:
+        committed = int(f.attrs["committed"])
+    assert committed > 0
+    grow("8m")
+    r = cli("build", world.tif, "-o", pack, *BUILD)
+    assert r.exit_code == 0 and f"{committed} tiles already built" in r.stderr, r.output
+    _same_datasets(pack, world.pack)
