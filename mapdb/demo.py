@@ -30,11 +30,10 @@ def run_demo(workdir: Path, threads: Optional[int] = None, echo: Callable = prin
     from mapdb.build import build
     from mapdb.errors import InputError
     from mapdb.evaluate import evaluate_files, format_metrics
+    from mapdb.outputs import check_outputs
     from mapdb.pack import format_info, info
     from mapdb.query import format_summary, query
     from mapdb.simulate import simulate
-
-    from mapdb.outputs import check_outputs
 
     workdir = Path(workdir)
     map_a, map_b = sample_paths()

@@ -41,6 +41,8 @@ def _stat_key(p: Path) -> Optional[tuple[int, int]]:
 def _probe_folder(folder: Path) -> Optional[str]:
     """Why files cannot be created in `folder` (None: they can). A real try: permission bits,
     read-only mounts and immutable folders all answer differently to root and to users."""
+    if not os.access(folder, os.W_OK | os.X_OK):  # the users' answer, without a trace
+        return "permission denied"
     try:
         fd, name = tempfile.mkstemp(prefix=".mapdb-probe-", dir=folder)
     except OSError as exc:
@@ -96,7 +98,7 @@ def check_outputs(outputs: Mapping[str, Optional[Path]], inputs: Iterable[Path] 
                 raise error(f"{opt} {path}: is a file; give a folder path")
             base = path if path.is_dir() else _existing_ancestor(path)
             if not base.is_dir():
-                raise error(f"{opt} {path}: {base} is not a folder; choose another path")
+                raise error(f"{opt} {path}: {base} is a file, not a folder; choose another path")
             if _stat_key(path) in input_keys:
                 raise error(f"{opt} {path} is an input of this command; choose another folder")
             if base not in probed:
@@ -112,8 +114,9 @@ def check_outputs(outputs: Mapping[str, Optional[Path]], inputs: Iterable[Path] 
         if opt in parents and not parent.exists():
             parent = _existing_ancestor(parent)
         if not parent.is_dir():
-            what = "is not a folder" if parent.exists() else "does not exist"
-            raise error(f"{opt} {path}: folder {parent} {what}; create it or choose another path")
+            what = " (a file has that name)" if parent.exists() else ""
+            raise error(f"{opt} {path}: folder {parent} does not exist{what}; create it or choose "
+                        "another path")
         if parent not in probed:
             probed[parent] = _probe_folder(parent)
         if probed[parent]:

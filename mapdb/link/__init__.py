@@ -202,8 +202,9 @@ def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], 
     conf = QueryConf.coerce(conf)
     outputs = {"--fixes": fixes_path, "--geojson": geojson, "--kml": kml, "--gpx": gpx,
                "--stats": stats_path}
-    check_outputs(outputs, [Path(pack)] + ([Path(source)] if Path(source).exists() else []),
-                  overwrite=overwrite)
+    inputs = [Path(pack)] + ([Path(source)] if Path(source).exists() else []) + [
+        Path(p) for p in (srt, log, camera.camera_file, conf.weights, conf.head) if p is not None]
+    check_outputs(outputs, inputs, overwrite=overwrite)
     if mavlink is not None and ground_amsl_m is not None:
         mavlink = replace(mavlink, ground_amsl_m=ground_amsl_m)
     extract.set_threads(threads)

@@ -67,7 +67,7 @@ CASES = [
     ("build.outputs.folder-missing", lambda w, t, L: (B(w, "-o", t / "no" / "p.h5"),
                                                       "does not exist")),
     ("build.outputs.parent-is-a-file", lambda w, t, L: (B(w, "-o", _file(t) / "p.h5"),
-                                                        "is not a folder")),
+                                                        "a file has that name")),
     ("build.outputs.folder-unwritable", lambda w, t, L: (B(w, "-o", _ro(t, L) / "p.h5"),
                                                          "not writable")),
     ("build.outputs.is-the-geotiff", lambda w, t, L: (B(w, "-o", w.tif, "--overwrite"),
@@ -139,7 +139,7 @@ CASES = [
     ("flight.outputs.folder-unwritable", lambda w, t, L: (
         ["flight", w.flight, "-o", _ro(t, L) / "f.csv"], "not writable")),
     ("flight.outputs.parent-is-a-file", lambda w, t, L: (
-        ["flight", w.flight, "-o", _file(t) / "f.csv"], "is not a folder")),
+        ["flight", w.flight, "-o", _file(t) / "f.csv"], "a file has that name")),
     ("flight.outputs.is-the-flight", lambda w, t, L: (
         ["flight", w.flight, "-o", w.flight, "--overwrite"], "is an input")),
     ("flight.outputs.is-a-photo", lambda w, t, L: (
@@ -150,7 +150,7 @@ CASES = [
     ("simulate.outputs.is-a-file", lambda w, t, L: (
         ["simulate", w.tif, "-o", _file(t), "--frames", 2], "is a file")),
     ("simulate.outputs.under-a-file", lambda w, t, L: (
-        ["simulate", w.tif, "-o", _file(t) / "sub", "--frames", 2], "not a folder")),
+        ["simulate", w.tif, "-o", _file(t) / "sub", "--frames", 2], "is a file, not a folder")),
     ("simulate.outputs.folder-unwritable", lambda w, t, L: (
         ["simulate", w.tif, "-o", _ro(t, L), "--frames", 2], "not writable")),
     ("simulate.outputs.parent-unwritable", lambda w, t, L: (
@@ -163,7 +163,7 @@ CASES = [
     # -- demo -o (a folder) -------------------------------------------------------------------
     ("demo.outputs.is-a-file", lambda w, t, L: (["demo", "-o", _file(t)], "is a file")),
     ("demo.outputs.under-a-file", lambda w, t, L: (["demo", "-o", _file(t) / "d"],
-                                                   "not a folder")),
+                                                   "is a file, not a folder")),
     ("demo.outputs.folder-unwritable", lambda w, t, L: (["demo", "-o", _ro(t, L)],
                                                         "not writable")),
     ("demo.outputs.parent-unwritable", lambda w, t, L: (["demo", "-o", _ro(t, L) / "d"],
@@ -190,7 +190,7 @@ CASES = [
     ("eval.outputs.plots-unwritable", lambda w, t, L: (E(w, "--plots", _ro(t, L)),
                                                        "not writable")),
     ("eval.outputs.plots-under-a-file", lambda w, t, L: (E(w, "--plots", _file(t) / "p"),
-                                                         "not a folder")),
+                                                         "is a file, not a folder")),
     ("eval.outputs.plots-hold-the-fixes", lambda w, t, L: (
         E(w, "--plots", t, fixes=_copy(w.fixes, t / "error_cdf.png")), "is an input")),
     # -- run --fixes / --geojson / --kml / --gpx / --stats ------------------------------------
@@ -204,6 +204,9 @@ CASES = [
         R(w, t, "--fixes", t / "a", "--geojson", t / "a"), "the same file")),
     ("run.outputs.gpx-folder-missing", lambda w, t, L: (R(w, t, "--gpx", t / "no" / "t.gpx"),
                                                         "does not exist")),
+    ("run.outputs.stats-is-the-log", lambda w, t, L: (
+        R(w, t, "--log", _file(t, "f.ulg"), "--stats", t / "f.ulg", "--overwrite"),
+        "is an input")),
     ("run.outputs.kml-exists", lambda w, t, L: (R(w, t, "--kml", _file(t, "t.kml")),
                                                 "--overwrite")),
 ]
