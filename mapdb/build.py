@@ -106,11 +106,13 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
           threads: Optional[int] = None, device: str = "cpu", overwrite: bool = False,
           bounds_lonlat: Optional[tuple] = None, jpeg_quality: int = JPEG_QUALITY,
           progress: bool = True, pretrained: bool = True, dem: Optional[Path] = None,
-          dem_scale: float = 1.0) -> Path:
+          dem_scale: float = 1.0, force: bool = False) -> Path:
     """Build `pack` from `inputs`; resumes `pack.partial` when a previous run was interrupted.
 
     `dem`: a terrain model (any CRS and resolution; values x `dem_scale` = metres) whose heights
     each tile stores on a small grid, so the query solves camera poses over relief.
+    The plan (tiles, pack size, memory, time: `mapdb.plan`) is logged before any tile is made,
+    and a plan that would not fit the disk or the memory is refused (PlanError) unless `force`.
     Returns the path of the finished pack.
     """
     from mapdb import extract, geo, tiling
@@ -125,10 +127,15 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     if tile_px < 64 or tile_px % 32:
         raise InputError(f"--tile-px must be a multiple of 32 and >= 64, got {tile_px}")
     tiling.stride_px(tile_px, overlap)  # the one overlap check, before any file is opened
+    if batch_size < 1:
+        raise InputError(f"--batch-size must be at least 1, got {batch_size}")
 
     mosaics = [tiling.open_mosaic(p, bands) for p in inputs]
     wcrs = tiling.working_crs(mosaics, crs)
     gsds = sorted(gsd) if gsd else [tiling.native_gsd(mosaics, wcrs)]
+    counts = tiling.count_tiles(mosaics, wcrs, gsds, tile_px, overlap, bounds_lonlat)
+    model, minfo = extract.load_backbone(preset, weights, device=device, pretrained=pretrained)
+    _plan(counts, gsds, tile_px, batch_size, minfo, pack, force)  # before any list of tiles
     specs = tiling.plan_tiles(mosaics, wcrs, gsds, tile_px, overlap, bounds_lonlat)
     terrain_dem = None
     if dem is not None:
@@ -136,7 +143,6 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
 
         terrain_dem = terrain.open_dem(Path(dem), dem_scale)
         terrain.check_covers(terrain_dem, wcrs, *_footprint_points(mosaics, wcrs))
-    model, minfo = extract.load_backbone(preset, weights, device=device, pretrained=pretrained)
     extract.set_threads(threads)
 
     input_records = [{"path": str(m.path), "sha256": file_sha256(m.path), "crs": geo.crs_name(m.crs),
@@ -243,6 +249,22 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     logger.info("wrote %s: %d tiles (%d skipped below %.0f%% valid)", pack, n, len(specs) - n,
                 100 * min_valid)
     return pack
+
+
+def _plan(counts, gsds, tile_px: int, batch_size: int, minfo: dict, pack: Path, force: bool):
+    """Log the build's plan; refuse one the machine cannot take unless `force`."""
+    from mapdb.plan import make_plan
+
+    part = partial_path(pack)
+    plan = make_plan(counts, gsds, tile_px, batch_size, global_dim=minfo["global_dim"],
+                     dense_dim=minfo["dense_dim"], dense_stride=minfo["dense_stride"],
+                     out_dir=pack.parent if str(pack.parent) else Path("."),
+                     already_bytes=part.stat().st_size if part.is_file() else 0)
+    logger.info("%s", plan.format())
+    if force and plan.problems():
+        logger.warning("--force: building although %s", "; ".join(plan.problems()))
+    plan.check(force)
+    return plan
 
 
 def _footprint_points(mosaics, crs, n: int = 24) -> tuple[np.ndarray, np.ndarray]:

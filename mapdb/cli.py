@@ -50,7 +50,9 @@ def clean_errors(fn=None, *, interrupted: str = RESUME_HINT):
         try:
             return fn(*args, **kwargs)
         except MapdbError as exc:
-            raise click.ClickException(str(exc)) from None
+            err = click.ClickException(str(exc))
+            err.exit_code = exc.exit_code  # 3: a damaged pack (README, exit status)
+            raise err from None
         except KeyboardInterrupt:
             click.echo(f"interrupted: {interrupted}", err=True)
             sys.exit(130)
@@ -81,9 +83,89 @@ def _ints(text: str | None) -> list[int] | None:
         raise click.BadParameter(f"expected comma-separated band numbers, got {text!r}") from None
 
 
+# -- bounded options: every number is range-checked at parse time (a usage error, exit status 2),
+# against the range its help text states (click prints IntRange / FloatRange ranges in --help).
+GSD_RANGE = (0.01, 10000.0)  # m/px: centimetre drone orthophotos to coarse satellite mosaics
+MAX_LEVELS = 16
+SIZE_RANGE = (32, 8192)  # simulated frame side, px
+ALT_RANGE = (1.0, 10000.0)  # simulated height above ground, m
+TIME_OFFSET = click.FloatRange(-1e9, 1e9)  # s: a camera clock that was never set is years off
+HFOV = click.FloatRange(1, 179)
+FOCAL_PX = click.FloatRange(1, 1e6)
+
+
+def _gsd_levels(ctx, param, text):
+    if text is None:
+        return None
+    vals = _floats(text)
+    lo, hi = GSD_RANGE
+    bad = [v for v in vals if not lo <= v <= hi]
+    if bad:
+        raise click.BadParameter(f"each ground resolution must be in [{lo:g}, {hi:g}] m/px, got "
+                                 f"{bad[0]:g}")
+    if len(set(vals)) > MAX_LEVELS:
+        raise click.BadParameter(f"at most {MAX_LEVELS} levels, got {len(set(vals))}")
+    return sorted(set(vals))
+
+
+def _tile_px(ctx, param, value):
+    if value % 32:
+        raise click.BadParameter(f"must be a multiple of 32, got {value}")
+    return value
+
+
+def _band_list(ctx, param, text):
+    vals = _ints(text)
+    if vals is not None and (not vals or any(not 1 <= v <= 1000 for v in vals)):
+        raise click.BadParameter(f"expected band numbers >= 1, got {text!r}")
+    return vals
+
+
+def _fps_option(ctx, param, text):
+    v = _fps(text)
+    if isinstance(v, float) and v > 1000:
+        raise click.BadParameter(f"expected at most 1000 frames per second, got {text!r}")
+    return text
+
+
+def _size(ctx, param, text):
+    lo, hi = SIZE_RANGE
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"expected WxH, e.g. 640x480, got {text!r}") from None
+    if not (lo <= w <= hi and lo <= h <= hi):
+        raise click.BadParameter(f"width and height must be in [{lo}, {hi}] px, got {text!r}")
+    return text
+
+
+def _alt(ctx, param, text):
+    lo, hi = ALT_RANGE
+    try:
+        vals = [float(v) for v in text.split(":")]
+    except ValueError:
+        vals = []
+    if len(vals) not in (1, 2) or not all(lo <= v <= hi for v in vals) or vals != sorted(vals):
+        raise click.BadParameter(f"expected metres M or MIN:MAX in [{lo:g}, {hi:g}], got {text!r}")
+    return text
+
+
+def _prior(ctx, param, text):
+    if text is None:
+        return None
+    try:
+        lat, lon, radius = (float(v) for v in text.split(","))
+    except ValueError:
+        lat = lon = radius = float("nan")
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180 and 0 < radius <= 1e6):
+        raise click.BadParameter(f"expected LAT,LON,RADIUS_M (degrees, degrees, metres in "
+                                 f"(0, 1e6]), got {text!r}")
+    return text
+
+
 device_opt = click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu",
                           show_default=True, help="Torch device for the networks.")
-threads_opt = click.option("--threads", type=click.IntRange(min=1), default=None,
+threads_opt = click.option("--threads", type=click.IntRange(1, 1024), default=None,
                            help="Threads of every compute pool (torch, OpenCV, faiss, BLAS); "
                            "default: the cores available minus one, or $MAPDB_THREADS.")
 overwrite_opt = click.option("--overwrite", is_flag=True, help="Replace an existing output.")
@@ -104,13 +186,17 @@ def main(verbose: int, quiet: int) -> None:
               help="Pack file to write (.h5).")
 @click.option("--crs", default=None, help="Working CRS, e.g. EPSG:32615 (default: UTM when it fits, "
               "else polar stereographic or a local transverse Mercator; see DESIGN.md).")
-@click.option("--gsd", default=None, help="Ground resolution(s) in m/px, e.g. 0.5,1,2 "
-              "(default: the input's native resolution, rounded).")
-@click.option("--tile-px", type=int, default=512, show_default=True, help="Tile side in pixels.")
-@click.option("--overlap", type=float, default=0.5, show_default=True, help="Tile overlap, 0..0.9.")
-@click.option("--min-valid", type=float, default=0.5, show_default=True,
+@click.option("--gsd", default=None, callback=_gsd_levels,
+              help="Ground resolution(s) in m/px, e.g. 0.5,1,2, each in [0.01, 10000], at most 16 "
+              "levels (default: the input's native resolution, rounded).")
+@click.option("--tile-px", type=click.IntRange(64, 4096), default=512, show_default=True,
+              callback=_tile_px, help="Tile side in pixels, a multiple of 32.")
+@click.option("--overlap", type=click.FloatRange(0, 0.9), default=0.5, show_default=True,
+              help="Tile overlap fraction.")
+@click.option("--min-valid", type=click.FloatRange(0, 1), default=0.5, show_default=True,
               help="Skip tiles with a smaller valid-pixel fraction.")
-@click.option("--bands", default=None, help="RGB band numbers, e.g. 3,2,1 (default 1,2,3).")
+@click.option("--bands", default=None, callback=_band_list,
+              help="RGB band numbers, e.g. 3,2,1 (default 1,2,3).")
 @click.option("--preset", default="xfeat", show_default=True, help="Model preset (see `mapdb weights`).")
 @click.option("--weights", type=click.Path(path_type=Path), default=None,
               help="Backbone weights file for presets whose weights the user supplies (DINOv2).")
@@ -118,18 +204,21 @@ def main(verbose: int, quiet: int) -> None:
               type=click.Choice(["auto", "flat", "ivfflat", "ivfpq", "ivfpq-rerank", "hnsw"]),
               default="auto", show_default=True,
               help="FAISS index (auto: exact below 100k tiles, IVF-flat above; see mapdb/index.py).")
-@click.option("--batch-size", type=int, default=8, show_default=True)
+@click.option("--batch-size", type=click.IntRange(1, 256), default=8, show_default=True,
+              help="Tiles through the backbone at once (memory grows with it).")
 @click.option("--dem", type=click.Path(path_type=Path), default=None,
               help="Terrain model (GeoTIFF, any CRS, heights in metres): tiles store heights so "
               "camera poses are solved over relief.")
-@click.option("--dem-scale", type=click.FloatRange(min=0, min_open=True), default=1.0,
+@click.option("--dem-scale", type=click.FloatRange(0, 1e6, min_open=True), default=1.0,
               show_default=True, help="Multiply DEM values by this to get metres (0.3048 for feet).")
+@click.option("--force", is_flag=True, help="Build even when the plan (printed first) does not "
+              "fit the free disk or the available memory.")
 @threads_opt
 @device_opt
 @overwrite_opt
 @clean_errors
 def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, weights, index_kind,
-          batch_size, dem, dem_scale, threads, device, overwrite):
+          batch_size, dem, dem_scale, force, threads, device, overwrite):
     """Build a pack from GeoTIFF mosaics (or VRTs).
 
     \b
@@ -140,10 +229,10 @@ def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, we
     from mapdb.build import build as run_build
     from mapdb.pack import format_info, info
 
-    out = run_build(list(inputs), pack, crs=crs, gsd=_floats(gsd), tile_px=tile_px, overlap=overlap,
-                    min_valid=min_valid, bands=_ints(bands), preset=preset, weights=weights,
+    out = run_build(list(inputs), pack, crs=crs, gsd=gsd, tile_px=tile_px, overlap=overlap,
+                    min_valid=min_valid, bands=bands, preset=preset, weights=weights,
                     index=index_kind, batch_size=batch_size, threads=threads, device=device,
-                    overwrite=overwrite, dem=dem, dem_scale=dem_scale)
+                    overwrite=overwrite, dem=dem, dem_scale=dem_scale, force=force)
     click.echo(format_info(info(out)))
 
 
@@ -186,16 +275,16 @@ _FLIGHT_OPTIONS = [
                  help="DJI SRT telemetry of a video FLIGHT (default: the .SRT beside it)."),
     click.option("--images", type=click.Path(path_type=Path), default=None,
                  help="Folder of the photos of a ULog / DataFlash FLIGHT."),
-    click.option("--fps", "fps_text", default=None,
-                 help="Video frames per second to use, or 'all' (default: 2, what the query "
-                 "sustains on a CPU)."),
-    click.option("--hfov", type=float, default=None,
+    click.option("--fps", "fps_text", default=None, callback=_fps_option,
+                 help="Video frames per second to use, in (0, 1000], or 'all' (default: 2, what "
+                 "the query sustains on a CPU)."),
+    click.option("--hfov", type=HFOV, default=None,
                  help="Horizontal field of view, degrees (fills or overrides the flight's)."),
-    click.option("--focal-px", type=float, default=None,
+    click.option("--focal-px", type=FOCAL_PX, default=None,
                  help="Focal length in pixels of the full frame (fills or overrides)."),
     click.option("--camera", "camera_file", type=click.Path(path_type=Path), default=None,
                  help="Camera calibration JSON (OpenCV layout: K, distortion, image size)."),
-    click.option("--time-offset", type=float, default=None,
+    click.option("--time-offset", type=TIME_OFFSET, default=None,
                  help="Seconds to add to the photos' EXIF times to get UTC (default: estimated)."),
 ]
 
@@ -246,11 +335,11 @@ def flight_cmd(flight_path, out, kind, srt, images, fps_text, hfov, focal_px, ca
 @click.option("--geojson", type=click.Path(path_type=Path), default=None, help="Also write a GeoJSON track.")
 @click.option("--kml", type=click.Path(path_type=Path), default=None, help="Also write a KML track.")
 @click.option("--gpx", type=click.Path(path_type=Path), default=None, help="Also write a GPX track.")
-@click.option("--top-k", type=click.IntRange(min=1), default=None,
+@click.option("--top-k", type=click.IntRange(1, 100), default=None,
               help="Candidates verified per frame (1 = the paper).")
-@click.option("--gsd", type=click.FloatRange(min=0, min_open=True), default=None,
+@click.option("--gsd", type=click.FloatRange(0, 1000, min_open=True), default=None,
               help="Frame ground resolution override, m/px.")
-@click.option("--min-inliers", type=click.IntRange(min=4), default=None,
+@click.option("--min-inliers", type=click.IntRange(4, 10000), default=None,
               help="Inliers needed for an ok fix.")
 @click.option("--rotations", type=click.IntRange(1, 72), default=None,
               help="Rotations swept when the yaw is unknown.")
@@ -271,7 +360,7 @@ def flight_cmd(flight_path, out, kind, srt, images, fps_text, hfov, focal_px, ca
 @click.option("--profile", is_flag=True, help="Per-stage milliseconds in fixes.csv and a summary.")
 @click.option("--independent", is_flag=True, help="Localize every frame alone (the paper's "
               "mode): no track filter, no search prior, no gating.")
-@click.option("--prior", "prior_text", default=None, metavar="LAT,LON,RADIUS_M",
+@click.option("--prior", "prior_text", default=None, metavar="LAT,LON,RADIUS_M", callback=_prior,
               help="Where the flight starts: the first frames are searched within RADIUS_M.")
 @click.option("--track", "track_path", type=click.Path(path_type=Path), default=None,
               help="Also write the filtered track (CSV, position and covariance per frame).")
@@ -313,6 +402,10 @@ def query(pack, flight, fixes, geojson, kml, gpx, top_k, gsd, min_inliers, rotat
                        flight_options=_flight_kwargs(kind, srt, images, fps_text, hfov, focal_px,
                                                      camera_file, time_offset))
     click.echo(format_summary(result, profile=profile))
+    if result.damaged:  # every other frame got its answer; the exit status says the pack is bad
+        from mapdb.query import damaged_error
+
+        raise damaged_error(pack, result.damaged)
 
 
 # -- mapdb run: live mode ----------------------------------------------------------------------
@@ -356,12 +449,12 @@ def _messages(text: str) -> tuple:
               help="Our MAVLink system id (a companion computer uses the autopilot's).")
 @click.option("--origin", "origin_text", default=None, help="LAT,LON[,ALT_AMSL] of the local "
               "frame for ODOMETRY / VISION (default: the autopilot's origin, else the first fix).")
-@click.option("--ground-amsl", type=float, default=None,
+@click.option("--ground-amsl", type=click.FloatRange(-500, 9000), default=None,
               help="Height of the map surface above MSL, m: makes GPS_INPUT / GGA 3D.")
 @click.option("--mount", type=click.Choice(["gimbal", "fixed"]), default="gimbal",
               show_default=True, help="Camera on a nadir gimbal (heading from the autopilot) or "
               "fixed to the body (its whole attitude).")
-@click.option("--camera-yaw", type=float, default=0.0, show_default=True,
+@click.option("--camera-yaw", type=click.FloatRange(-360, 360), default=0.0, show_default=True,
               help="Heading of the image top relative to the vehicle's nose, degrees clockwise.")
 @click.option("--no-priors", is_flag=True, help="Do not use the autopilot's attitude and "
               "altitude as frame priors.")
@@ -372,26 +465,26 @@ def _messages(text: str) -> tuple:
 @click.option("--log", "log_path", type=click.Path(path_type=Path), default=None,
               help="PX4 ULog or ArduPilot DataFlash log whose attitude and height are the "
               "frames' priors (matched by time through its GPS clock).")
-@click.option("--time-offset", type=float, default=None,
+@click.option("--time-offset", type=TIME_OFFSET, default=None,
               help="Seconds to add to the photos' EXIF times to get UTC (with --log).")
-@click.option("--hfov", type=float, default=None,
+@click.option("--hfov", type=HFOV, default=None,
               help="Horizontal field of view, degrees (fills or overrides the frames').")
-@click.option("--focal-px", type=float, default=None,
+@click.option("--focal-px", type=FOCAL_PX, default=None,
               help="Focal length in pixels of the full frame (fills or overrides).")
 @click.option("--camera", "camera_file", type=click.Path(path_type=Path), default=None,
               help="Camera calibration JSON (OpenCV layout: K, distortion, image size).")
-@click.option("--alt", "alt_m", type=click.FloatRange(min=0, min_open=True), default=None,
+@click.option("--alt", "alt_m", type=click.FloatRange(0, 100000, min_open=True), default=None,
               help="Height above the map, m, for frames neither their metadata nor the "
               "autopilot tells.")
 @click.option("--existing", is_flag=True, help="Folder source: also localize the files already "
               "there at the start.")
 @click.option("--keep-all", is_flag=True, help="Localize every frame (a replay) instead of "
               "dropping to the newest when frames come faster.")
-@click.option("--stop-after-idle", "idle_stop_s", type=click.FloatRange(min=0), default=None,
+@click.option("--stop-after-idle", "idle_stop_s", type=click.FloatRange(0, 1e6), default=None,
               help="Folder source: stop after this many seconds without a new file.")
-@click.option("--max-frames", type=click.IntRange(min=1), default=None,
+@click.option("--max-frames", type=click.IntRange(1, 10**9), default=None,
               help="Stop after localizing this many frames.")
-@click.option("--top-k", type=click.IntRange(min=1), default=None,
+@click.option("--top-k", type=click.IntRange(1, 100), default=None,
               help="Candidates verified per frame (1 = the paper).")
 @click.option("--weights", type=click.Path(path_type=Path), default=None,
               help="Backbone weights file, for packs built with user-supplied weights (DINOv2).")
@@ -438,6 +531,10 @@ def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
         idle_stop_s=idle_stop_s, max_frames=max_frames, threads=threads, device=device,
         overwrite=overwrite)
     click.echo(format_summary(result.summary))
+    if result.damaged:
+        from mapdb.query import damaged_error
+
+        raise damaged_error(pack, result.damaged)
 
 
 @main.command("eval")
@@ -469,20 +566,23 @@ def eval_cmd(fixes, flights, json_out, plots, map_path):
               help="Folder for the frames and flight.csv.")
 @click.option("--pattern", type=click.Choice(["straight", "lawnmower", "random"]), default="lawnmower",
               show_default=True)
-@click.option("--length-m", type=float, default=None, help="Trajectory length (default: fits the map).")
-@click.option("--frames", "n_frames", type=int, default=None, help="Number of frames.")
-@click.option("--alt", "alt_m", default="120", show_default=True,
-              help="Altitude AGL in m, or MIN:MAX for a varying altitude.")
-@click.option("--hfov", type=float, default=60.0, show_default=True, help="Horizontal FOV, degrees.")
-@click.option("--size", default="640x480", show_default=True, help="Image size WxH.")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--length-m", type=click.FloatRange(1, 1e6), default=None,
+              help="Trajectory length, m (default: fits the map).")
+@click.option("--frames", "n_frames", type=click.IntRange(1, 100000), default=None,
+              help="Number of frames.")
+@click.option("--alt", "alt_m", default="120", show_default=True, callback=_alt,
+              help="Altitude AGL in m, or MIN:MAX for a varying altitude, in [1, 10000].")
+@click.option("--hfov", type=HFOV, default=60.0, show_default=True, help="Horizontal FOV, degrees.")
+@click.option("--size", default="640x480", show_default=True, callback=_size,
+              help="Image size WxH, each in [32, 8192] px.")
+@click.option("--seed", type=click.IntRange(0, 2**32 - 1), default=0, show_default=True)
 @click.option("--tilt", "tilt_deg", type=click.FloatRange(0, 30), default=3.0, show_default=True,
               help="Camera roll and pitch drawn per frame in [-TILT, TILT] degrees (0 = nadir).")
 @click.option("--attitude-noise", type=click.FloatRange(0, 10), default=0.0, show_default=True,
               help="Noise (1-sigma, degrees) of the logged roll/pitch; the truth is kept too.")
 @click.option("--dem", type=click.Path(path_type=Path), default=None,
               help="Render over this terrain model (heights in metres); --alt is above it.")
-@click.option("--dem-scale", type=click.FloatRange(min=0, min_open=True), default=1.0,
+@click.option("--dem-scale", type=click.FloatRange(0, 1e6, min_open=True), default=1.0,
               show_default=True, help="Multiply DEM values by this to get metres.")
 @overwrite_opt
 @clean_errors
@@ -527,11 +627,13 @@ def verify(pack):
     """Recompute every checksum and check the index against the descriptors."""
     from mapdb.pack import verify as run_verify
 
+    from mapdb.errors import DamagedPackError
+
     problems = run_verify(pack)
     if problems:
         for p in problems:
             click.echo(f"FAIL {p}", err=True)
-        raise click.ClickException(f"{pack}: {len(problems)} problem(s); rebuild the pack")
+        raise DamagedPackError(f"{pack}: {len(problems)} problem(s); rebuild the pack")
     click.echo(f"{pack}: OK")
 
 

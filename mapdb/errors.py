@@ -7,6 +7,8 @@ Messages name the offending file or value and say how to fix it; the CLI prints 
 class MapdbError(Exception):
     """Root of every error mapdb raises on purpose."""
 
+    exit_code = 1  # the CLI's exit status for this error
+
 
 class InputError(MapdbError, ValueError):
     """A user input (file, option, value) is unusable."""
@@ -47,3 +49,23 @@ class FrameError(MapdbError):
     def __init__(self, status, message: str) -> None:
         super().__init__(message)
         self.status = status
+
+
+class ManifestError(PackError):
+    """A pack's manifest does not validate against `manifest.schema.json` (a key missing or of
+    the wrong type): the pack cannot be trusted and is refused at open."""
+
+
+class DamagedPackError(PackError):
+    """Stored pack data failed its checksum or could not be read (a damaged disk, a bad copy):
+    the CLI exits with status 3 and asks for `mapdb verify`."""
+
+    exit_code = 3
+
+
+class DamagedTileError(DamagedPackError):
+    """One tile's stored rows failed their CRC or could not be read; the query skips the tile."""
+
+    def __init__(self, tile: int, message: str) -> None:
+        super().__init__(message)
+        self.tile = tile

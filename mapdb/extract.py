@@ -82,6 +82,25 @@ def get_preset(preset: str) -> Dict[str, Any]:
     return PRESETS[preset]
 
 
+def check_device(device: str) -> None:
+    """One InputError line when torch cannot use `device` (e.g. cuda on a CPU-only build),
+    instead of torch's assertion deep inside the first `.to(device)`."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise InputError(f"--device {device}: not a torch device ({exc}); use cpu or cuda") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise InputError(f"--device {device}: CUDA is not available here (torch "
+                             f"{torch.__version__}, built with CUDA {torch.version.cuda}); use "
+                             f"--device cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise InputError(f"--device {device}: this machine has {torch.cuda.device_count()} "
+                             f"CUDA device(s)")
+    elif dev.type not in ("cpu",):
+        raise InputError(f"--device {device}: mapdb runs on cpu or cuda")
+
+
 def load_backbone(preset: str, weights: Optional[Path] = None, device: str = "cpu",
                   pretrained: bool = True) -> Tuple[nn.Module, Dict[str, Any]]:
     """Build the preset's backbone in eval mode on `device` and describe it for the manifest.
@@ -89,6 +108,7 @@ def load_backbone(preset: str, weights: Optional[Path] = None, device: str = "cp
     Returns (model, info) with info keys: preset, backbone, weights_name, weights_sha256 (None with
     pretrained=False), global_dim, dense_dim, dense_stride.
     """
+    check_device(device)
     spec = get_preset(preset)
     module = importlib.import_module(f"mapdb.models.{spec['backbone']}")
     loader = getattr(module, spec["loader"])

@@ -46,11 +46,14 @@ class FineConf(Conf):
     _name = "fine conf"
     threshold: float = option(0.01, "sigma on K*R (heatmap x reliability); 0.05 left too few on "
                               "real data", min=0)
-    top_k: int = option(2048, "keypoints kept per image, best K*R first", min=1)
-    nms_px: int = option(5, "max-pool window of the non-maximum suppression, pixels (odd)", min=1)
+    top_k: int = option(2048, "keypoints kept per image, best K*R first", min=1,
+                       max=65536)
+    nms_px: int = option(5, "max-pool window of the non-maximum suppression, pixels (odd)", min=1,
+                        max=99)
     detect_on: str = option("kr", "'kr': NMS + sigma on K*R (paper); 'k': on K, ranked by K*R "
                             "(official XFeat)", choices=("kr", "k"))
-    border_px: int = option(4, "drop keypoints this close to a padded or cropped edge", min=0)
+    border_px: int = option(4, "drop keypoints this close to a padded or cropped edge", min=0,
+                           max=256)
     min_cossim: float = option(0.0, "mutual-NN pairs need a descriptor cosine above this (-1: no "
                                "check)", min=-1, max=1)
     ransac: str = option("usac_magsac", "robust homography estimator", choices=tuple(_RANSAC))
@@ -60,7 +63,7 @@ class FineConf(Conf):
                               min=0)
     confidence: float = option(0.999, "RANSAC confidence", min=0, max=1, min_open=True,
                                max_open=True)
-    max_iters: int = option(10000, "RANSAC iterations", min=1)
+    max_iters: int = option(10000, "RANSAC iterations", min=1, max=1_000_000)
     max_scale: float = option(8.0, "reject homographies scaling areas by more than this (or "
                               "1/this)", min=1)
     max_cond: float = option(1e7, "reject numerically degenerate homographies (condition "

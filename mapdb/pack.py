@@ -5,7 +5,10 @@ A pack is one HDF5 file with columnar datasets, one row per tile, described in
 says how it was built and holds a sha256 per dataset. `PackWriter` writes `PACK.partial` a whole
 batch at a time and records the committed row count only after the rows are flushed, so an
 interrupted build resumes at a batch boundary. `Pack` opens a finished pack read-only and refuses
-anything it cannot trust (not HDF5, truncated, unfinished, other schema version, missing datasets).
+anything it cannot trust (not HDF5, truncated, unfinished, other schema version, missing datasets,
+a manifest that does not validate against its schema). Every tile's rows carry a CRC32
+(`/tiles/crc`, `tile_crc`) that `Pack` checks the first time the tile is read: a damaged tile is
+recorded in `Pack.damaged` and refused (`DamagedTileError`), so a query skips it and says so.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import io
 import json
 import logging
 import math
+import zlib
 from datetime import datetime, timezone
 from functools import cached_property
 from pathlib import Path
@@ -25,14 +29,17 @@ import numpy as np
 from affine import Affine
 
 from mapdb import __version__
-from mapdb.errors import PackError
+from mapdb.errors import DamagedPackError, DamagedTileError, ManifestError, PackError
 from mapdb.outputs import check_outputs, is_enospc, write_error
 from mapdb.types import Tile, TileSpec
 
 logger = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 2  # 2: optional per-tile terrain heights (tiles/height); 1 still opens
-READABLE_VERSIONS = (1, 2)
+# 2: optional per-tile terrain heights (tiles/height); 3: per-tile CRC32 (tiles/crc). 1 and 2 still
+# open (their tiles cannot be checked at query time: a logged note; DESIGN.md).
+SCHEMA_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
+MANIFEST_SCHEMA = "manifest.schema.json"  # in mapdb/data/, identical to schemas/
 FORMAT = "mapdb-pack"  # root attribute `format`: tells a pack from any other HDF5 file
 # v108: attributes larger than 64 KiB (the manifest); not v110, whose superblock marks a file
 # "open for write" so that a partial file left by kill -9 could not be reopened to resume.
@@ -71,6 +78,8 @@ INDEX = "index/faiss"  # serialized faiss index, uint8 (nbytes,), contiguous
 # optional: terrain heights of each tile's lattice samples (`mapdb build --dem`), NaN = unknown
 HEIGHT = "tiles/height"  # (N, G, G) float32, G = mapdb.terrain.GRID; metres
 HEIGHT_COLUMN = (HEIGHT, np.dtype("<f4"), "height")
+# schema 3: CRC32 of each tile's stored rows, `tile_crc` (what a query reads of the tile)
+CRC = "tiles/crc"  # (N,) uint32
 ROW_DATASETS = tuple(c[0] for c in COLUMNS.values()) + (JPEG_OFFSET, JPEG_LENGTH)
 DATASETS = ROW_DATASETS + (JPEG_BYTES, INDEX)
 BATCH_KEYS = tuple(COLUMNS) + ("jpeg",)
@@ -89,6 +98,25 @@ def _json_default(obj: Any) -> Any:
 def dumps_manifest(manifest: dict) -> str:
     """The manifest as the canonical JSON string stored in the pack (sorted keys)."""
     return json.dumps(manifest, sort_keys=True, default=_json_default, allow_nan=False)
+
+
+def _le_bytes(arr: Any, dtype: str) -> bytes:
+    return np.ascontiguousarray(arr, dtype=np.dtype(dtype)).tobytes()
+
+
+def tile_crc(transform: np.ndarray, jpeg: bytes, mask: np.ndarray, dense: np.ndarray,
+             height: Optional[np.ndarray] = None) -> int:
+    """CRC32 of one tile's stored rows, in this order: its `/tiles/transform` row (f8), its JPEG
+    file, its `/imagery/mask` row (bit-packed u1), its `/features/dense` row (f2) and, in a pack
+    with terrain, its `/tiles/height` row (f4), all little-endian C order. It depends on the
+    content only, not on the row number, so merging or subsetting packs copies it as it is."""
+    c = zlib.crc32(_le_bytes(transform, "<f8"))
+    c = zlib.crc32(bytes(jpeg), c)
+    c = zlib.crc32(_le_bytes(mask, "u1"), c)
+    c = zlib.crc32(_le_bytes(dense, "<f2"), c)
+    if height is not None:
+        c = zlib.crc32(_le_bytes(height, "<f4"), c)
+    return c & 0xFFFFFFFF
 
 
 def _row_chunk(row_shape: tuple, dtype: np.dtype) -> int:
@@ -128,7 +156,7 @@ def _columns(row_shapes: dict) -> dict:
 
 
 def _row_datasets(f: h5py.File) -> tuple:
-    return ROW_DATASETS + ((HEIGHT,) if HEIGHT in f else ())
+    return ROW_DATASETS + tuple(n for n in (HEIGHT, CRC) if n in f)
 
 
 class PackWriter:
@@ -212,7 +240,7 @@ class PackWriter:
             same = (a.get("format") == FORMAT and a.get("state") in ("partial", "complete")
                     and int(a.get("schema_version", -1)) == SCHEMA_VERSION
                     and all(_attr_equal(a.get(k), v) for k, v in layout.items())
-                    and all(name in f for name in DATASETS[:-1]))
+                    and all(name in f for name in DATASETS[:-1] + (CRC,)))
             if not same:
                 why = ("another build's settings or inputs" if a.get("format") == FORMAT
                        else "no resumable build")
@@ -266,7 +294,7 @@ class PackWriter:
             f[COLUMNS["mask"][0]].attrs["width"] = int(layout["tile_px"])
             f.create_dataset(JPEG_BYTES, shape=(0,), maxshape=(None,), dtype="u1",
                              chunks=(BLOB_CHUNK,))  # JPEG does not compress further
-            for name, dtype in ((JPEG_OFFSET, "<i8"), (JPEG_LENGTH, "<i4")):
+            for name, dtype in ((JPEG_OFFSET, "<i8"), (JPEG_LENGTH, "<i4"), (CRC, "<u4")):
                 f.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dtype,
                                  chunks=(4096,), compression="gzip",
                                  compression_opts=GZIP_LEVEL, shuffle=True)
@@ -319,6 +347,10 @@ class PackWriter:
         offsets = self._blob_end + np.concatenate([[0], np.cumsum(lengths)[:-1]])
         cols[JPEG_OFFSET] = offsets.astype("<i8")
         cols[JPEG_LENGTH] = lengths.astype("<i4")
+        heights = cols.get("height")
+        cols[CRC] = np.array([tile_crc(cols["transform"][j], jpegs[j], cols["mask"][j],
+                                       cols["dense"][j], None if heights is None else heights[j])
+                              for j in range(b)], "<u4")
         start, stop = self.committed, self.committed + b
         blob_stop = self._blob_end + int(lengths.sum())
         try:
@@ -416,6 +448,26 @@ def _attr_equal(stored: Any, expected: Any) -> bool:
     return type(expected)(stored) == expected
 
 
+def _short(exc: BaseException) -> str:
+    return str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
+
+
+def _validate_manifest(manifest: Any, path: Path) -> None:
+    """One ManifestError naming the first key that does not validate against the schema."""
+    from mapdb import schemacheck
+
+    if not isinstance(manifest, dict):
+        raise ManifestError(f"{path}: the manifest is not a JSON object; the pack is corrupt, "
+                            f"rebuild it")
+    problems = schemacheck.errors(manifest, schemacheck.load(MANIFEST_SCHEMA))
+    if problems:
+        where, what = problems[0]
+        more = f" (and {len(problems) - 1} more problem(s))" if len(problems) > 1 else ""
+        raise ManifestError(f"{path}: manifest key {where!r} {what}{more} "
+                            f"(mapdb/data/{MANIFEST_SCHEMA}); the pack is corrupt or was not "
+                            f"written by mapdb: rebuild it")
+
+
 class Pack:
     """A finished pack, opened read-only. Use as a context manager or call `close()`.
 
@@ -445,12 +497,22 @@ class Pack:
         self._cache: dict[str, np.ndarray] = {}  # whole columns, read on first use
         self._handles: dict[str, h5py.Dataset] = {}  # open datasets keep their chunk cache
         self._index = None
+        # per-tile checks: each tile is checked once, on its first read
+        self.has_crc = CRC in self._f and self.version >= 3
+        self.damaged: dict[int, str] = {}  # tile -> why it is refused
+        self._checked: set[int] = set()
+        self._fresh: Optional[tuple[int, dict]] = None  # the rows the last check read
+        self._crc: Optional[np.ndarray] = None
+        if not self.has_crc:
+            logger.info("%s is a schema %d pack without per-tile checksums: damaged imagery is "
+                        "not noticed at query time; `mapdb verify` checks it, a rebuild adds them",
+                        self.path, self.version)
 
     def _check(self) -> dict:
         f, p = self._f, self.path
         if f.attrs.get("format") != FORMAT:
             raise PackError(f"{p} is not a mapdb pack or is corrupt; rebuild it with `mapdb build`")
-        version = int(f.attrs.get("schema_version", -1))
+        self.version = version = int(f.attrs.get("schema_version", -1))
         if version not in READABLE_VERSIONS:
             raise PackError(f"{p} has pack schema version {version} but this mapdb "
                             f"({__version__}) reads versions {list(READABLE_VERSIONS)}; rebuild the pack "
@@ -463,7 +525,8 @@ class Pack:
         except (KeyError, ValueError, TypeError):
             raise PackError(f"{p} has no readable manifest; the pack is corrupt, "
                             f"rebuild it") from None
-        missing = [n for n in DATASETS if n not in f]
+        _validate_manifest(manifest, p)
+        missing = [n for n in DATASETS + ((CRC,) if version >= 3 else ()) if n not in f]
         if missing:
             raise PackError(f"{p} lacks dataset(s) {', '.join('/' + n for n in missing)}; the pack "
                             f"is corrupt, rebuild it")
@@ -471,9 +534,6 @@ class Pack:
         if len(set(rows.values())) != 1:
             raise PackError(f"{p} has columns of different lengths {rows}; the pack is corrupt, "
                             f"rebuild it")
-        bad = [k for k in ("tile_px", "levels", "crs_wkt") if k not in manifest]
-        if bad:
-            raise PackError(f"{p} manifest lacks {bad}; the pack is corrupt, rebuild it")
         return manifest
 
     # -- lifecycle -----------------------------------------------------------------------------
@@ -496,15 +556,78 @@ class Pack:
 
     # -- columns -------------------------------------------------------------------------------
     def _read(self, name: str, sel: Any = ()) -> np.ndarray:
-        """`dataset[sel]`, with a damaged chunk reported as a PackError naming the dataset."""
+        """`dataset[sel]`, with a damaged chunk reported as a DamagedPackError naming the
+        dataset."""
         try:
             ds = self._handles.get(name)
             if ds is None:
                 ds = self._handles[name] = self._f[name]
             return ds[sel]
         except OSError as exc:
-            raise PackError(f"{self.path}: cannot read /{name} ({exc}); the pack is corrupt, "
-                            f"check it with `mapdb verify {self.path}` and rebuild it") from None
+            err = DamagedPackError(f"{self.path}: cannot read /{name} ({_short(exc)}); the pack "
+                                   f"is damaged: run `mapdb verify {self.path}` and rebuild it")
+            err.what = f"/{name} cannot be read: {_short(exc)}"
+            raise err from None
+
+    # -- per-tile checks -------------------------------------------------------------------------
+    def _rows(self, i: int) -> dict:
+        """Everything stored for tile `i` that `tile_crc` covers, read from the file."""
+        off, n = int(self._read(JPEG_OFFSET, i)), int(self._read(JPEG_LENGTH, i))
+        return {"transform": self._cell("transform", i),
+                "jpeg": self._read(JPEG_BYTES, slice(off, off + n)).tobytes(),
+                "mask": self._read(COLUMNS["mask"][0], i),
+                "dense": self._read(COLUMNS["dense"][0], i),
+                "height": self._read(HEIGHT, i) if HEIGHT in self._f else None}
+
+    def _crc_of(self, i: int) -> Optional[int]:
+        """The stored CRC of tile `i`; None when it cannot be read (its chunk is damaged)."""
+        if self._crc is None:  # the whole column, chunk by chunk: a bad chunk costs its rows
+            ds = self._f[CRC]
+            step = (ds.chunks or (ds.shape[0] or 1,))[0]
+            col = np.zeros(self.n, np.int64)
+            for a in range(0, self.n, step):
+                try:
+                    col[a:a + step] = ds[a:a + step]
+                except OSError:
+                    col[a:a + step] = -1
+            self._crc = col
+        v = int(self._crc[i])
+        return None if v < 0 else v
+
+    def tile_damage(self, i: int) -> Optional[str]:
+        """Why tile `i` cannot be trusted (its rows fail their CRC or cannot be read), None when
+        it is sound. Checked on the first call, then remembered (`damaged`)."""
+        i = self._row(i)
+        if i in self._checked:
+            return self.damaged.get(i)
+        self._checked.add(i)
+        why = None
+        try:
+            rows = self._rows(i)
+        except DamagedPackError as exc:
+            why = getattr(exc, "what", str(exc))
+        else:
+            if self.has_crc:
+                want = self._crc_of(i)
+                if want is None:
+                    why = f"its checksum in /{CRC} cannot be read"
+                elif tile_crc(**rows) != want:
+                    why = f"its stored rows do not match /{CRC}"
+            if why is None:
+                self._fresh = (i, rows)
+        if why is not None:
+            self.damaged[i] = why
+            logger.info("%s: tile %d is damaged (%s); it is skipped", self.path, i, why)
+        return why
+
+    def _sound(self, i: int) -> Optional[dict]:
+        """Raise DamagedTileError for a damaged tile; the rows the check just read, if any."""
+        why = self.tile_damage(i)
+        if why is not None:
+            raise DamagedTileError(i, f"{self.path}: tile {i} is damaged ({why}); run "
+                                      f"`mapdb verify {self.path}`")
+        fresh, self._fresh = self._fresh, None
+        return fresh[1] if fresh is not None and fresh[0] == i else None
 
     def _column(self, key: str) -> np.ndarray:
         """A whole per-tile column, read on first use and cached read-only (nothing is read at
@@ -586,14 +709,19 @@ class Pack:
                         transform=Affine(*(float(v) for v in self._cell("transform", i))))
 
     def jpeg(self, i: int) -> bytes:
-        """The stored JPEG file of tile `i`."""
+        """The stored JPEG file of tile `i` (DamagedTileError when the tile is damaged)."""
         i = self._row(i)
+        rows = self._sound(i)
+        if rows is not None:
+            return rows["jpeg"]
         off, n = int(self._read(JPEG_OFFSET, i)), int(self._read(JPEG_LENGTH, i))
         return self._read(JPEG_BYTES, slice(off, off + n)).tobytes()
 
     def mask(self, i: int) -> np.ndarray:
         """(S, S) bool valid-pixel mask of tile `i`."""
-        packed = self._read(COLUMNS["mask"][0], self._row(i))
+        i = self._row(i)
+        self._sound(i)
+        packed = self._read(COLUMNS["mask"][0], i)
         return np.unpackbits(packed, axis=-1, count=self.tile_px, bitorder="big").astype(bool)
 
     def tile(self, i: int) -> Tile:
@@ -601,8 +729,9 @@ class Pack:
         from PIL import Image
 
         spec = self.spec(i)
+        data = self.jpeg(i)  # DamagedTileError when the tile fails its check
         try:
-            with Image.open(io.BytesIO(self.jpeg(i))) as im:
+            with Image.open(io.BytesIO(data)) as im:
                 rgb = np.asarray(im.convert("RGB"))
         except (OSError, ValueError) as exc:
             raise PackError(f"{self.path}: tile {i} imagery cannot be decoded ({exc}); run "
@@ -618,7 +747,8 @@ class Pack:
         name = COLUMNS["dense"][0]
         out = np.empty((len(ids), *self._f[name].shape[1:]), np.float32)
         for j, i in enumerate(ids):
-            out[j] = self._read(name, self._row(i))
+            rows = self._sound(self._row(i))
+            out[j] = rows["dense"] if rows is not None else self._read(name, int(i))
         return out
 
     @property
@@ -631,15 +761,27 @@ class Pack:
         for a pack built without a DEM."""
         if not self.has_heights:
             return None
-        return np.asarray(self._read(HEIGHT, self._row(i)), np.float32)
+        i = self._row(i)
+        rows = self._sound(i)
+        return np.asarray(rows["height"] if rows is not None else self._read(HEIGHT, i),
+                          np.float32)
 
-    def index(self):
-        """The deserialized faiss index over `global_desc()` (cached)."""
+    def index(self, check: bool = True):
+        """The deserialized faiss index over `global_desc()` (cached). `check`: its bytes must
+        match their sha256 in the manifest (the index is stored uncompressed, so nothing else
+        would notice a flipped byte); DamagedPackError when not."""
         if self._index is None:
             from mapdb import index as faiss_index
 
+            raw = self._read(INDEX)
+            want = (self.manifest.get("checksums") or {}).get(INDEX)
+            if check and want and hashlib.sha256(np.ascontiguousarray(raw).tobytes()
+                                                 ).hexdigest() != want:
+                raise DamagedPackError(f"{self.path}: /{INDEX} does not match its checksum; the "
+                                       f"pack is damaged: run `mapdb verify {self.path}` and "
+                                       f"rebuild it")
             try:
-                self._index = faiss_index.deserialize(self._read(INDEX))
+                self._index = faiss_index.deserialize(raw)
             except RuntimeError as exc:  # faiss' own reader rejects a damaged stream
                 raise PackError(f"{self.path}: /{INDEX} cannot be deserialized ({exc}); rebuild "
                                 f"the pack") from None
@@ -679,7 +821,21 @@ def verify(path: Path) -> list[str]:
         if INDEX not in bad:
             gname = COLUMNS["global"][0]
             problems += _verify_index(p, check_recall=gname not in bad)
+        problems += _verify_tiles(p)
     return problems
+
+
+def _verify_tiles(p: Pack, shown: int = 20) -> list[str]:
+    """Every tile through the query's own check (`Pack.tile_damage`): one line naming the
+    damaged tiles, as the query would skip them."""
+    for i in range(p.n):
+        p.tile_damage(i)
+    if not p.damaged:
+        return []
+    ids = sorted(p.damaged)
+    listed = ", ".join(f"{i} ({p.damaged[i]})" for i in ids[:shown])
+    more = f", and {len(ids) - shown} more" if len(ids) > shown else ""
+    return [f"tiles: {len(ids)} damaged, a query skips them: {listed}{more}"]
 
 
 def _verify_index(p: Pack, check_recall: bool) -> list[str]:
@@ -687,7 +843,7 @@ def _verify_index(p: Pack, check_recall: bool) -> list[str]:
 
     name = "/" + INDEX
     try:
-        idx = p.index()
+        idx = p.index(check=False)  # the checksums were compared above
     except Exception as exc:  # faiss raises RuntimeError on a damaged stream
         return [f"{name}: cannot be deserialized ({exc})"]
     kind = faiss_index.index_kind(idx)

@@ -333,15 +333,9 @@ def _tile_range(lo: float, hi: float, g: float, tile_px: int, stride: int) -> ra
     return range(k0, k1 + 1)
 
 
-def plan_tiles(mosaics: Sequence[MosaicInfo], crs, gsds: Sequence[float], tile_px: int = 512,
-               overlap: float = 0.5, bounds_lonlat: Optional[BBox] = None) -> list[TileSpec]:
-    """Every candidate tile, ordered by (level, source, grid_row, grid_col); index = ordinal.
-
-    Per level and source the tiles are the cells of the level grid (module docstring) that meet the
-    source's reprojected extent, edges included; `bounds_lonlat` (west, south, east, north) clips
-    that extent. Raises GeorefError when no input overlaps `bounds_lonlat`.
-    """
-    stride = stride_px(tile_px, overlap)
+def _plan_extents(mosaics: Sequence[MosaicInfo], crs, gsds: Sequence[float],
+                  bounds_lonlat: Optional[BBox]) -> list:
+    """Each source's extent in the working CRS clipped to `bounds_lonlat` (None: outside it)."""
     if not gsds or any(not (g > 0 and math.isfinite(g)) for g in gsds):
         raise InputError(f"--gsd must be positive numbers, got {list(gsds)}")
     area = None
@@ -361,6 +355,30 @@ def plan_tiles(mosaics: Sequence[MosaicInfo], crs, gsds: Sequence[float], tile_p
         names = ", ".join(str(m.path) for m in mosaics)
         raise GeorefError(f"inputs do not overlap the requested area {tuple(bounds_lonlat or ())}: "
                           f"{names}; check the bounds (lon/lat west,south,east,north) and inputs")
+    return extents
+
+
+def count_tiles(mosaics: Sequence[MosaicInfo], crs, gsds: Sequence[float], tile_px: int = 512,
+                overlap: float = 0.5, bounds_lonlat: Optional[BBox] = None) -> list[int]:
+    """Candidate tiles per level, as `plan_tiles` would enumerate them, counted arithmetically
+    (a plan of billions of tiles is refused before any is made)."""
+    stride = stride_px(tile_px, overlap)
+    extents = _plan_extents(mosaics, crs, gsds, bounds_lonlat)
+    return [sum(len(_tile_range(-e[3], -e[1], g, tile_px, stride))
+                * len(_tile_range(e[0], e[2], g, tile_px, stride)) for e in extents if e is not None)
+            for g in gsds]
+
+
+def plan_tiles(mosaics: Sequence[MosaicInfo], crs, gsds: Sequence[float], tile_px: int = 512,
+               overlap: float = 0.5, bounds_lonlat: Optional[BBox] = None) -> list[TileSpec]:
+    """Every candidate tile, ordered by (level, source, grid_row, grid_col); index = ordinal.
+
+    Per level and source the tiles are the cells of the level grid (module docstring) that meet the
+    source's reprojected extent, edges included; `bounds_lonlat` (west, south, east, north) clips
+    that extent. Raises GeorefError when no input overlaps `bounds_lonlat`.
+    """
+    stride = stride_px(tile_px, overlap)
+    extents = _plan_extents(mosaics, crs, gsds, bounds_lonlat)
     specs: list[TileSpec] = []
     for level, g in enumerate(gsds):
         step = stride * g

@@ -148,10 +148,11 @@ def test_verify_names_the_dataset_with_a_flipped_byte(built, tmp_path, name):
         fh.seek(offset + size // 2)
         fh.write(bytes([byte[0] ^ 0xFF]))
     result = run("-q", "verify", pack)
-    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert result.exit_code == 3 and "Traceback" not in result.output  # 3: a damaged pack
     fails = [ln for ln in result.stderr.splitlines() if ln.startswith("FAIL ")]
-    assert len(fails) == 1 and fails[0].startswith(f"FAIL /{name}: "), result.stderr
-    assert f"{pack}: 1 problem(s); rebuild the pack" in result.stderr
+    named = [ln for ln in fails if not ln.startswith("FAIL tiles: ")]  # + the tiles a query skips
+    assert len(named) == 1 and named[0].startswith(f"FAIL /{name}: "), result.stderr
+    assert f"{pack}: {len(fails)} problem(s); rebuild the pack" in result.stderr
 
 
 # -- overwrite, multi-level ----------------------------------------------------------------------
@@ -318,8 +319,6 @@ def test_error_missing_weights(mosaic, tmp_path, monkeypatch):
     (["--preset", "nope"], "unknown preset 'nope'"),
     (["--crs", "EPSG:4326"], "not a projected CRS"),
     (["--crs", "bogus"], "not a CRS"),
-    (["--tile-px", "100"], "--tile-px must be a multiple of 32"),
-    (["--overlap", "1.5"], "--overlap must be in [0, 1)"),
     (["--bands", "1,2,9"], "--bands asks for [9]"),
 ])
 def test_error_bad_options(mosaic, tmp_path, args, needle):
@@ -328,10 +327,15 @@ def test_error_bad_options(mosaic, tmp_path, args, needle):
     assert not list(tmp_path.glob("p.h5*"))
 
 
-def test_bad_gsd_is_a_usage_error(mosaic, tmp_path):
-    result = run("-q", "build", mosaic, "-o", tmp_path / "p.h5", "--gsd", "0,1")
+@pytest.mark.parametrize("args,needle", [
+    (["--gsd", "0,1"], "expected positive numbers"),
+    (["--tile-px", "100"], "must be a multiple of 32"),  # ranges: tests/hostile/test_bounds.py
+    (["--overlap", "1.5"], "0<=x<=0.9"),
+])
+def test_bad_numbers_are_usage_errors(mosaic, tmp_path, args, needle):
+    result = run("-q", "build", mosaic, "-o", tmp_path / "p.h5", *args)
     assert result.exit_code == 2 and "Traceback" not in result.output
-    assert "expected positive numbers" in result.stderr
+    assert needle in result.stderr
 
 
 def test_far_away_crs_is_clean(mosaic, tmp_path):

@@ -159,7 +159,7 @@ def test_round_trip_every_column(built, batches):
         m = p.manifest
         assert m["schema_version"] == SCHEMA_VERSION and m["counts"]["tiles"] == 12
         assert m["index"] == {"kind": "flat", "ntotal": 12}
-        assert set(m["checksums"]) == set(pk.DATASETS)
+        assert set(m["checksums"]) == set(pk.DATASETS) | {pk.CRC}
 
 
 def test_layout_chunking_and_compression(built):
@@ -218,7 +218,10 @@ def test_verify_names_a_flipped_byte(built, name):
     problems = verify(built)
     assert problems, name
     assert any(p.startswith(f"/{name}:") for p in problems), problems
-    assert all(("/" + name) in p for p in problems), problems  # nothing else blamed
+    # nothing else blamed; the per-tile check names the tiles a query would skip
+    assert all(("/" + name) in p or p.startswith("tiles: ") for p in problems), problems
+    if name != "index/faiss":
+        assert any(p.startswith("tiles: ") for p in problems), problems
     if name == "features/dense":  # readers report the damage as a PackError, not an h5py error
         with Pack(built) as p, pytest.raises(PackError, match="/features/dense"):
             p.dense([0])
@@ -261,7 +264,7 @@ def test_open_wrong_schema_version(built):
     with pytest.raises(PackError) as e:
         Pack(built)
     msg = str(e.value)
-    assert f"version {SCHEMA_VERSION + 1}" in msg and "versions [1, 2]" in msg
+    assert f"version {SCHEMA_VERSION + 1}" in msg and "versions [1, 2, 3]" in msg
     assert "rebuild" in msg and str(built) in msg
 
 

@@ -556,11 +556,12 @@ def test_a_fix_that_contradicts_the_track_is_inconsistent(line, tmp_path):
 
 def test_start_prior_outside_the_pack_or_without_radius(scene, tmp_path):
     pack, flight, _ = scene
-    for prior, words in (("0,0,500", "outside the pack"), ("45.1,15.2,0", "positive"),
-                         ("45.1", "LAT,LON,RADIUS_M")):
-        line = one_error_line(run("-q", "query", pack, flight, "-o", tmp_path / "f.csv",
-                                  "--prior", prior))
-        assert words in line, line
+    line = one_error_line(run("-q", "query", pack, flight, "-o", tmp_path / "f.csv",
+                              "--prior", "0,0,500"))
+    assert "outside the pack" in line, line
+    for prior in ("45.1,15.2,0", "45.1"):  # malformed: a usage error at parse time
+        res = run("-q", "query", pack, flight, "-o", tmp_path / "f.csv", "--prior", prior)
+        assert res.exit_code == 2 and "LAT,LON,RADIUS_M" in res.stderr, res.output
     assert not (tmp_path / "f.csv").exists()
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence, Union
 
@@ -65,6 +65,7 @@ class RunResult:
     records: list[FrameRecord]
     summary: dict
     interrupted: bool  # ended by Ctrl-C / SIGTERM
+    damaged: dict = field(default_factory=dict)  # tile -> why: damaged pack tiles skipped
 
 
 class _Outputs:
@@ -230,6 +231,9 @@ def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], 
     write_tracks(fixes, geojson, kml, gpx, times)
     if stats_path is not None:
         write_stats(stats_path, records, s)
+    from mapdb.query import warn_damaged
+
+    warn_damaged(loc.pack)
     if error is not None:
         raise error
-    return RunResult(fixes, records, s, interrupted)
+    return RunResult(fixes, records, s, interrupted, dict(loc.pack.damaged))

@@ -25,7 +25,7 @@ from typing import Any, Mapping, Optional, Union
 
 import numpy as np
 
-from mapdb.errors import FrameError, MapdbError, PackError
+from mapdb.errors import DamagedPackError, DamagedTileError, FrameError, MapdbError, PackError
 from mapdb.query.conf import QueryConf
 from mapdb.query.hypotheses import ScalePlan, YawHypothesis, YawMemory
 from mapdb.query.output import FIX_COLUMNS, STAGES, FixWriter, format_summary, write_fixes
@@ -156,7 +156,11 @@ class Localizer:
             fix = Fix(frame.name, exc.status, message=str(exc))
         except (KeyboardInterrupt, MemoryError):
             raise
-        except MapdbError as exc:  # e.g. a tile of a damaged pack: this frame, not the flight
+        except DamagedPackError as exc:
+            if not isinstance(exc, DamagedTileError):
+                raise  # a column or the index: no frame can be trusted, stop (exit status 3)
+            fix = Fix(frame.name, Status.ERROR, message=str(exc))  # counted in pack.damaged
+        except MapdbError as exc:  # this frame, not the flight
             fix = Fix(frame.name, Status.ERROR, message=str(exc))
         except Exception as exc:  # one bad frame never stops a flight
             logger.warning("%s: internal error %s: %s", frame.name, type(exc).__name__, exc,
@@ -276,8 +280,8 @@ class Localizer:
             cands = self.retriever.search(q, prep.level, hyp.top_k, near)
         if near is None:  # near a prediction, distance already ranks the tiles
             with timer("rerank"):
-                cands = self.retriever.rerank(q, cands)
-        cands = cands[:hyp.top_k]
+                cands = self.retriever.rerank(q, self.tiles.usable(cands))
+        cands = self.tiles.usable(cands, hyp.top_k)  # a damaged tile is skipped (and counted)
         if not cands:
             return []
         return self.verifier.verify(shot.image, image_gsd, prep, q, cands, plan, hyp, timer,
@@ -309,6 +313,7 @@ class QueryResult:
     fixes_path: Path
     seconds: float
     frames_run: int  # frames localized by this run
+    damaged: dict = field(default_factory=dict)  # tile -> why: damaged tiles the run skipped
 
 
 def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path] = None,
@@ -360,7 +365,25 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
                 run += 1
         finally:  # interrupted too: the tracks hold every fix made so far
             write_tracks(writer.rows, geojson, kml, gpx, utc_times(frames))
-    return QueryResult(writer.rows, fixes_path, time.perf_counter() - t0, run)
+            warn_damaged(loc.pack)
+    return QueryResult(writer.rows, fixes_path, time.perf_counter() - t0, run,
+                       dict(loc.pack.damaged))
+
+
+def warn_damaged(pack, shown: int = 20) -> None:
+    """One warning naming the damaged tiles a run skipped (none: nothing)."""
+    if not pack.damaged:
+        return
+    ids = sorted(pack.damaged)
+    listed = ", ".join(f"{i} ({pack.damaged[i]})" for i in ids[:shown])
+    more = f", and {len(ids) - shown} more" if len(ids) > shown else ""
+    logger.warning("%s: %d damaged tile(s) skipped: %s%s", pack.path, len(ids), listed, more)
+
+
+def damaged_error(pack_path, damaged: Mapping) -> DamagedPackError:
+    """What the run ends with when it skipped damaged tiles (exit status 3)."""
+    return DamagedPackError(f"pack {pack_path} is damaged ({len(damaged)} tiles): run "
+                            f"`mapdb verify {pack_path}`")
 
 
 def _progress(frames: list, enabled: bool):

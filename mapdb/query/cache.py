@@ -58,6 +58,17 @@ class TileCache:
         self._heights = LRU(dense)
         self._median_height: Optional[float] = None
 
+    def usable(self, cands: list, n: Optional[int] = None) -> list:
+        """The first `n` (all) candidates whose tile is sound, checking each tile once
+        (`Pack.tile_damage`): a damaged tile is skipped, and the pack counts it."""
+        out = []
+        for c in cands:
+            if n is not None and len(out) >= n:
+                break
+            if self.pack.tile_damage(c.tile) is None:
+                out.append(c)
+        return out
+
     def image(self, tile: int):
         """`mapdb.types.Tile` with decoded RGB pixels and mask."""
         return self._images.get(tile, lambda: self.pack.tile(tile))
@@ -83,6 +94,7 @@ class TileCache:
         b = self.pack.bounds()
         inside = np.flatnonzero((b[:, 0] <= x) & (x <= b[:, 2]) & (b[:, 1] <= y) & (y <= b[:, 3])
                                 & (self.pack.levels_col() == level))
+        inside = np.array([t for t in inside if self.pack.tile_damage(int(t)) is None], np.int64)
         if len(inside) == 0:
             return None
         cx, cy = (b[inside, 0] + b[inside, 2]) / 2, (b[inside, 1] + b[inside, 3]) / 2
@@ -97,7 +109,8 @@ class TileCache:
         """A typical terrain height of the pack (from a sample of tiles), None without terrain."""
         if self._median_height is None and self.pack.has_heights:
             ids = np.unique(np.linspace(0, self.pack.n - 1, min(64, self.pack.n)).astype(int))
-            vals = [h for i in ids for h in [self.pack.heights(int(i))] if h is not None]
+            vals = [h for i in ids if self.pack.tile_damage(int(i)) is None
+                    for h in [self.pack.heights(int(i))] if h is not None]
             known = np.concatenate([v[np.isfinite(v)] for v in vals]) if vals else np.zeros(0)
             self._median_height = float(np.median(known)) if known.size else None
         return self._median_height

@@ -20,10 +20,11 @@ class QueryConf(Conf):
     _name = "query conf"
 
     # retrieval
-    top_k: int = option(5, "candidates verified per yaw hypothesis (1 = the paper's top-1)", min=1)
+    top_k: int = option(5, "candidates verified per yaw hypothesis (1 = the paper's top-1)", min=1,
+                        max=100)
     rerank: str = option("dense", "'dense': re-rank the global top-rerank_m by region-level dense "
                          "similarity; 'none': global descriptor only", choices=("dense", "none"))
-    rerank_m: int = option(32, "global candidates re-ranked", min=1)
+    rerank_m: int = option(32, "global candidates re-ranked", min=1, max=1000)
     retrieval_only: bool = option(False, "ablation: report the retrieved tile's centre, no matching")
     # coarse and fine matching
     coarse: str = option("sascm", "'sascm' or 'none' (fine matching over the whole retrieved "
@@ -34,21 +35,21 @@ class QueryConf(Conf):
                           "(the classical baseline)", choices=("xfeat", "lighterglue", "sift"))
     fine: FineConf = option(FineConf(), "mapdb.fine options (keypoints, RANSAC)")
     region_margin: float = option(1.5, "region B side = region A side x margin (+ 2 coarse cells)",
-                                  min=1)
+                                  min=1, max=10)
     fine_min_px: int = option(320, "upsample regions A/B until the frame's short side has this "
-                              "many px", min=32)
-    fine_max_up: float = option(4.0, "... by at most this factor", min=1)
+                              "many px", min=32, max=4096)
+    fine_max_up: float = option(4.0, "... by at most this factor", min=1, max=16)
     fine_tile_max_kp: int = option(8192, "keypoints of an upsampled tile (fine top_k x f^2, "
-                                   "capped)", min=1)
+                                   "capped)", min=1, max=65536)
     # verification policy
-    min_inliers: int = option(15, "inliers for an 'ok' fix", min=4)
+    min_inliers: int = option(15, "inliers for an 'ok' fix", min=4, max=10000)
     distinct_ratio: float = option(0.7, "'ambiguous' when another place has more than this "
                                    "fraction of the best's evidence", min=0, max=1,
                                    min_open=True)
     distinct_m: float = option(15.0, "'another place': a verified position farther than this "
                                "from the best, metres", min=0, min_open=True)
     accept_inliers: int = option(40, "stop trying hypotheses once a fix is this well verified",
-                                 min=1)
+                                 min=1, max=100000)
     scale_tol: float = option(1.6, "accepted homography scale range when the frame's gsd is "
                               "known", min=1, min_open=True)
     max_aniso: float = option(2.0, "accepted homography anisotropy (shear) at the frame centre",
@@ -83,11 +84,12 @@ class QueryConf(Conf):
     max_gap_s: float = option(10.0, "a longer gap between frames drops the track lock", min=0,
                               min_open=True)
     track_misses: int = option(5, "frames in a row without a fix before the lock is dropped",
-                               min=1)
+                               min=1, max=100000)
     gate_p: float = option(0.999, "gate of a locked track (chi-square probability, 2 dof): a "
                            "fix outside it is 'inconsistent'", choices=(0.99, 0.999))
     track_reset_inliers: int = option(120, "a fix this well verified overrides an inconsistent "
-                                      "track, which restarts from it", min=1)
+                                      "track, which restarts from it", min=1,
+                                      max=100000)
     fix_floor_m: float = option(2.0, "added (1-sigma, metres) to every fix's uncertainty in the "
                                 "track filter: what the covariance does not model", min=0)
     frame_interval_s: float = option(1.0, "time between frames that carry no timestamp, s",
@@ -104,17 +106,19 @@ class QueryConf(Conf):
                                 "tried again", min=0, max=90, min_open=True)
     sweep_factor: float = option(2.0, "with a logged yaw, swept hypotheses need this x "
                                  "min_inliers", min=1)
-    sweep_top_k: int = option(2, "... and verify only this many candidates", min=1)
+    sweep_top_k: int = option(2, "... and verify only this many candidates", min=1, max=100)
     # frame
     gsd: Optional[float] = option(None, "frame ground resolution override, m/px", min=0,
-                                  min_open=True)
+                                  min_open=True, max=1000)
     decode_max_side: Optional[int] = option(None, "decode photos at most this big (None: what "
-                                            "the pack level needs)", min=64)
+                                            "the pack level needs)", min=64,
+                                            max=16384)
     weights: Optional[Path] = option(None, "backbone weights file for presets the user supplies")
     # caches
-    tile_cache: int = option(64, "decoded tiles (and their fine features) kept in memory", min=1)
+    tile_cache: int = option(64, "decoded tiles (and their fine features) kept in memory", min=1,
+                             max=4096)
     dense_cache: int = option(1024, "tiles' dense features kept in memory (float16, ~128 KB "
-                              "each)", min=1)
+                              "each)", min=1, max=65536)
 
     @property
     def min_verified(self) -> int:
