@@ -31,6 +31,17 @@ def configure_logging(verbosity: int) -> None:
     root.setLevel(level)
 
 
+class Bounded(click.FloatRange):
+    """click.FloatRange that also refuses NaN (it compares False with either bound)."""
+
+    def convert(self, value, param, ctx):
+        rv = super().convert(value, param, ctx)
+        if rv != rv:
+            self.fail(f"{value!r} is not a number in the range {self._describe_range()}", param,
+                      ctx)
+        return rv
+
+
 RESUME_HINT = "the partial output is kept; run the same command again to resume"
 
 
@@ -89,9 +100,9 @@ GSD_RANGE = (0.01, 10000.0)  # m/px: centimetre drone orthophotos to coarse sate
 MAX_LEVELS = 16
 SIZE_RANGE = (32, 8192)  # simulated frame side, px
 ALT_RANGE = (1.0, 10000.0)  # simulated height above ground, m
-TIME_OFFSET = click.FloatRange(-1e9, 1e9)  # s: a camera clock that was never set is years off
-HFOV = click.FloatRange(1, 179)
-FOCAL_PX = click.FloatRange(1, 1e6)
+TIME_OFFSET = Bounded(-1e9, 1e9)  # s: a camera clock that was never set is years off
+HFOV = Bounded(1, 179)
+FOCAL_PX = Bounded(1, 1e6)
 
 
 def _gsd_levels(ctx, param, text):
@@ -122,7 +133,10 @@ def _band_list(ctx, param, text):
 
 
 def _fps_option(ctx, param, text):
-    v = _fps(text)
+    try:
+        v = _fps(text)
+    except click.BadParameter as exc:  # named by click as the option it checks
+        raise click.BadParameter(exc.message) from None
     if isinstance(v, float) and v > 1000:
         raise click.BadParameter(f"expected at most 1000 frames per second, got {text!r}")
     return text
@@ -191,9 +205,9 @@ def main(verbose: int, quiet: int) -> None:
               "levels (default: the input's native resolution, rounded).")
 @click.option("--tile-px", type=click.IntRange(64, 4096), default=512, show_default=True,
               callback=_tile_px, help="Tile side in pixels, a multiple of 32.")
-@click.option("--overlap", type=click.FloatRange(0, 0.9), default=0.5, show_default=True,
+@click.option("--overlap", type=Bounded(0, 0.9), default=0.5, show_default=True,
               help="Tile overlap fraction.")
-@click.option("--min-valid", type=click.FloatRange(0, 1), default=0.5, show_default=True,
+@click.option("--min-valid", type=Bounded(0, 1), default=0.5, show_default=True,
               help="Skip tiles with a smaller valid-pixel fraction.")
 @click.option("--bands", default=None, callback=_band_list,
               help="RGB band numbers, e.g. 3,2,1 (default 1,2,3).")
@@ -209,7 +223,7 @@ def main(verbose: int, quiet: int) -> None:
 @click.option("--dem", type=click.Path(path_type=Path), default=None,
               help="Terrain model (GeoTIFF, any CRS, heights in metres): tiles store heights so "
               "camera poses are solved over relief.")
-@click.option("--dem-scale", type=click.FloatRange(0, 1e6, min_open=True), default=1.0,
+@click.option("--dem-scale", type=Bounded(0, 1e6, min_open=True), default=1.0,
               show_default=True, help="Multiply DEM values by this to get metres (0.3048 for feet).")
 @click.option("--force", is_flag=True, help="Build even when the plan (printed first) does not "
               "fit the free disk or the available memory.")
@@ -337,7 +351,7 @@ def flight_cmd(flight_path, out, kind, srt, images, fps_text, hfov, focal_px, ca
 @click.option("--gpx", type=click.Path(path_type=Path), default=None, help="Also write a GPX track.")
 @click.option("--top-k", type=click.IntRange(1, 100), default=None,
               help="Candidates verified per frame (1 = the paper).")
-@click.option("--gsd", type=click.FloatRange(0, 1000, min_open=True), default=None,
+@click.option("--gsd", type=Bounded(0, 1000, min_open=True), default=None,
               help="Frame ground resolution override, m/px.")
 @click.option("--min-inliers", type=click.IntRange(4, 10000), default=None,
               help="Inliers needed for an ok fix.")
@@ -449,12 +463,12 @@ def _messages(text: str) -> tuple:
               help="Our MAVLink system id (a companion computer uses the autopilot's).")
 @click.option("--origin", "origin_text", default=None, help="LAT,LON[,ALT_AMSL] of the local "
               "frame for ODOMETRY / VISION (default: the autopilot's origin, else the first fix).")
-@click.option("--ground-amsl", type=click.FloatRange(-500, 9000), default=None,
+@click.option("--ground-amsl", type=Bounded(-500, 9000), default=None,
               help="Height of the map surface above MSL, m: makes GPS_INPUT / GGA 3D.")
 @click.option("--mount", type=click.Choice(["gimbal", "fixed"]), default="gimbal",
               show_default=True, help="Camera on a nadir gimbal (heading from the autopilot) or "
               "fixed to the body (its whole attitude).")
-@click.option("--camera-yaw", type=click.FloatRange(-360, 360), default=0.0, show_default=True,
+@click.option("--camera-yaw", type=Bounded(-360, 360), default=0.0, show_default=True,
               help="Heading of the image top relative to the vehicle's nose, degrees clockwise.")
 @click.option("--no-priors", is_flag=True, help="Do not use the autopilot's attitude and "
               "altitude as frame priors.")
@@ -473,14 +487,14 @@ def _messages(text: str) -> tuple:
               help="Focal length in pixels of the full frame (fills or overrides).")
 @click.option("--camera", "camera_file", type=click.Path(path_type=Path), default=None,
               help="Camera calibration JSON (OpenCV layout: K, distortion, image size).")
-@click.option("--alt", "alt_m", type=click.FloatRange(0, 100000, min_open=True), default=None,
+@click.option("--alt", "alt_m", type=Bounded(0, 100000, min_open=True), default=None,
               help="Height above the map, m, for frames neither their metadata nor the "
               "autopilot tells.")
 @click.option("--existing", is_flag=True, help="Folder source: also localize the files already "
               "there at the start.")
 @click.option("--keep-all", is_flag=True, help="Localize every frame (a replay) instead of "
               "dropping to the newest when frames come faster.")
-@click.option("--stop-after-idle", "idle_stop_s", type=click.FloatRange(0, 1e6), default=None,
+@click.option("--stop-after-idle", "idle_stop_s", type=Bounded(0, 1e6), default=None,
               help="Folder source: stop after this many seconds without a new file.")
 @click.option("--max-frames", type=click.IntRange(1, 10**9), default=None,
               help="Stop after localizing this many frames.")
@@ -566,23 +580,24 @@ def eval_cmd(fixes, flights, json_out, plots, map_path):
               help="Folder for the frames and flight.csv.")
 @click.option("--pattern", type=click.Choice(["straight", "lawnmower", "random"]), default="lawnmower",
               show_default=True)
-@click.option("--length-m", type=click.FloatRange(1, 1e6), default=None,
+@click.option("--length-m", type=Bounded(1, 1e6), default=None,
               help="Trajectory length, m (default: fits the map).")
 @click.option("--frames", "n_frames", type=click.IntRange(1, 100000), default=None,
               help="Number of frames.")
 @click.option("--alt", "alt_m", default="120", show_default=True, callback=_alt,
               help="Altitude AGL in m, or MIN:MAX for a varying altitude, in [1, 10000].")
-@click.option("--hfov", type=HFOV, default=60.0, show_default=True, help="Horizontal FOV, degrees.")
+@click.option("--hfov", type=Bounded(5, 150), default=60.0, show_default=True,
+              help="Horizontal FOV, degrees.")
 @click.option("--size", default="640x480", show_default=True, callback=_size,
               help="Image size WxH, each in [32, 8192] px.")
 @click.option("--seed", type=click.IntRange(0, 2**32 - 1), default=0, show_default=True)
-@click.option("--tilt", "tilt_deg", type=click.FloatRange(0, 30), default=3.0, show_default=True,
+@click.option("--tilt", "tilt_deg", type=Bounded(0, 30), default=3.0, show_default=True,
               help="Camera roll and pitch drawn per frame in [-TILT, TILT] degrees (0 = nadir).")
-@click.option("--attitude-noise", type=click.FloatRange(0, 10), default=0.0, show_default=True,
+@click.option("--attitude-noise", type=Bounded(0, 10), default=0.0, show_default=True,
               help="Noise (1-sigma, degrees) of the logged roll/pitch; the truth is kept too.")
 @click.option("--dem", type=click.Path(path_type=Path), default=None,
               help="Render over this terrain model (heights in metres); --alt is above it.")
-@click.option("--dem-scale", type=click.FloatRange(0, 1e6, min_open=True), default=1.0,
+@click.option("--dem-scale", type=Bounded(0, 1e6, min_open=True), default=1.0,
               show_default=True, help="Multiply DEM values by this to get metres.")
 @overwrite_opt
 @clean_errors

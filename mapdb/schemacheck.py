@@ -43,12 +43,18 @@ def packaged_schema(name: str) -> str:
     return resources.files("mapdb").joinpath("data", name).read_text(encoding="utf-8")
 
 
+@lru_cache(maxsize=None)
 def load(name: str) -> dict:
-    """A packaged schema, parsed and checked to use only supported keywords."""
-    schema = json.loads(packaged_schema(name))
+    """A packaged schema, parsed and checked to use only supported keywords (cached: do not
+    modify it)."""
+    return check_keywords(json.loads(packaged_schema(name)), name)
+
+
+def check_keywords(schema: dict, name: str = "schema") -> dict:
+    """`schema` itself, or ValueError naming the keywords this validator does not implement."""
     unsupported = sorted(set(_keywords(schema)) - SUPPORTED)
     if unsupported:
-        raise ValueError(f"schema {name} uses keyword(s) {unsupported} this validator lacks")
+        raise ValueError(f"{name} uses keyword(s) {unsupported} this validator lacks")
     return schema
 
 
