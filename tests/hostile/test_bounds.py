@@ -198,34 +198,37 @@ def _no_disk(monkeypatch, free=10_000):
     monkeypatch.setattr(plan_mod.shutil, "disk_usage", lambda p: usage(free, 0, free))
 
 
-def test_no_disk_refuses_and_force_builds(sc, tmp_path, monkeypatch):
+def test_no_disk_refuses_in_the_library(sc, tmp_path, monkeypatch):
     from mapdb.build import build
-    from mapdb.pack import Pack
 
     _no_disk(monkeypatch)
     with pytest.raises(plan_mod.PlanError, match="on disk and 10 KB is free"):
         build([sc["map"]], tmp_path / "p.h5", tile_px=256, progress=False, threads=1)
     assert list(tmp_path.iterdir()) == []
-    out = build([sc["map"]], tmp_path / "p.h5", tile_px=256, progress=False, threads=1,
-                force=True)
-    with Pack(out) as p:
-        assert p.n == 16
 
 
 def test_no_memory_refuses_with_one_line(sc, tmp_path, monkeypatch):
     monkeypatch.setattr(plan_mod, "available_memory", lambda: 50_000_000)
     line = one_line(cli("-q", "build", sc["map"], "-o", tmp_path / "p.h5", "--tile-px", 256))
     assert "of memory and 50 MB is available" in line and "--force" in line
+    assert list(tmp_path.iterdir()) == []
 
 
-def test_the_cli_prints_the_plan_then_builds(sc, tmp_path):
-    res = cli("build", sc["map"], "-o", tmp_path / "p.h5", "--tile-px", 256, "--threads", 1)
+def test_the_cli_prints_the_plan_and_force_builds_what_it_refused(sc, tmp_path, monkeypatch):
+    from mapdb.pack import Pack
+
+    _no_disk(monkeypatch)  # the estimate says no; the user knows better
+    res = cli("build", sc["map"], "-o", tmp_path / "p.h5", "--tile-px", 256, "--threads", 1,
+              "--force")
     assert res.exit_code == 0, res.output
     plan = [ln for ln in res.stderr.splitlines() if "plan: " in ln]
     assert len(plan) == 1, res.stderr
     assert "30 candidate tiles of 256 px (30 at 0.5 m/px)" in plan[0]  # 16 kept, as sc["pack"]
     for word in ("pack ~", "peak memory ~", "time ~", "measured on"):
         assert word in plan[0]
+    assert any("--force: building although the pack needs" in ln for ln in res.stderr.splitlines())
+    with Pack(tmp_path / "p.h5") as p:
+        assert p.n == 16
 
 
 def test_the_estimate_is_near_the_real_pack(sc):

@@ -5,7 +5,6 @@ that opens a pack; never a KeyError traceback later. The schema ships inside the
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 

@@ -254,3 +254,14 @@ def test_a_schema_2_pack_with_flipped_imagery_is_caught_by_verify(sc, tmp_path, 
     damage_jpeg(pack, used_tile)
     lines = clean_failure(cli("-q", "verify", pack), 3)
     assert any(ln.startswith("FAIL /imagery/jpeg: sha256 mismatch") for ln in lines), lines
+
+
+def test_live_run_skips_the_damaged_tile_and_exits_3(damaged_runs, sc, used_tile, tmp_path):
+    pack, _, _ = damaged_runs["jpeg"]
+    res = cli("run", pack, "--source", sc["flight"].parent, "--existing", "--stop-after-idle", 0,
+              "--keep-all", "--max-frames", 1, "--alt", 100, "--hfov", 60, "--threads", 1, "--fixes",
+              tmp_path / "fixes.csv")
+    lines = clean_failure(res, 3)
+    assert lines[-1] == f"Error: pack {pack} is damaged (1 tiles): run `mapdb verify {pack}`"
+    rows = read_rows(tmp_path / "fixes.csv")
+    assert rows and all(int(r["tile"]) != used_tile for r in rows if r["status"] == "ok")
