@@ -1,5 +1,5 @@
 """The built wheel is a whole product: installed outside the source tree, `mapdb demo` finds its
-sample maps (package data), not the checkout's."""
+sample maps (package data), not the checkout's, and the pack manifest's schema ships with it."""
 
 from __future__ import annotations
 
@@ -32,12 +32,15 @@ def test_installed_wheel_ships_the_demo_maps(tmp_path):
             "a, b = d.sample_paths()\n"
             "print(mapdb.__file__)\n"
             "print(a)\n"
-            "print(sum(open_mosaic(p).width for p in (a, b)))\n")
+            "print(sum(open_mosaic(p).width for p in (a, b)))\n"
+            "from mapdb import schemacheck\n"  # Pack validates manifests against it on open
+            "print(len(schemacheck.load('manifest.schema.json')['required']))\n")
     out = subprocess.run([sys.executable, "-c", code], cwd=work, capture_output=True, text=True,
                          env={**os.environ, "PYTHONPATH": str(site)}, timeout=120, check=True)
-    mod, sample, width = out.stdout.split()
+    mod, sample, width, required = out.stdout.split()
     assert Path(mod).is_relative_to(site) and Path(sample).is_relative_to(site), out.stdout
     assert int(width) == 2 * 1536
+    assert int(required) == 18
     helptext = subprocess.run([sys.executable, "-m", "mapdb", "demo", "--help"], cwd=work,
                               capture_output=True, text=True, timeout=120,
                               env={**os.environ, "PYTHONPATH": str(site)})

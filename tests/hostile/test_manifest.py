@@ -125,11 +125,6 @@ def test_the_packaged_schema_is_the_documented_one():
     assert 3 in SCHEMA["properties"]["schema_version"]["enum"]
 
 
-def test_the_wheel_ships_the_schema():
-    text = (ROOT / "pyproject.toml").read_text()
-    assert '"data/*.json"' in text  # package-data glob that holds mapdb/data/manifest.schema.json
-
-
 def test_the_validator_refuses_a_keyword_it_does_not_check():
     schemacheck.load(pk.MANIFEST_SCHEMA)  # the shipped schema uses only supported keywords
     with pytest.raises(ValueError, match="uniqueItems"):
