@@ -146,14 +146,15 @@ def test_every_integer_setting_is_bounded():
 # -- the build plan ----------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("gsd,tile_px,overlap,bounds", [
-    ([0.5], 256, 0.5, None), ([0.5, 1.0, 2.0], 128, 0.25, None), ([0.7], 64, 0.9, None),
-    ([0.5], 96, 0.0, (15.000, 45.10, 15.002, 45.13)),
+@pytest.mark.parametrize("gsd,tile_px,overlap,bounds,inputs", [
+    ([0.5], 256, 0.5, None, 1), ([0.5, 1.0, 2.0], 128, 0.25, None, 1), ([0.7], 64, 0.9, None, 1),
+    ([0.5], 96, 0.0, (15.0005, 45.139, 15.002, 45.141), 1), ([0.5, 1.5], 160, 0.5, None, 2),
+    ([0.5], 96, 0.0, (15.000, 45.10, 15.002, 45.13), 1),  # outside the map: both refuse
 ])
-def test_tiles_are_counted_as_they_are_planned(sc, gsd, tile_px, overlap, bounds):
+def test_tiles_are_counted_as_they_are_planned(sc, gsd, tile_px, overlap, bounds, inputs):
     from mapdb import tiling
 
-    mosaics = [tiling.open_mosaic(sc["map"])]
+    mosaics = [tiling.open_mosaic(p) for p in (sc["map"], sc["later"])[:inputs]]
     crs = tiling.working_crs(mosaics)
     args = (mosaics, crs, gsd, tile_px, overlap, bounds)
     try:
@@ -164,6 +165,8 @@ def test_tiles_are_counted_as_they_are_planned(sc, gsd, tile_px, overlap, bounds
         return
     counts = tiling.count_tiles(*args)
     assert sum(counts) == len(specs) > 0
+    if bounds is not None:  # a real clip: fewer than the whole map
+        assert sum(counts) < sum(tiling.count_tiles(mosaics, crs, gsd, tile_px, overlap))
     assert counts == [sum(s.level == i for s in specs) for i in range(len(gsd))]
 
 
