@@ -316,6 +316,22 @@ class QueryResult:
     damaged: dict = field(default_factory=dict)  # tile -> why: damaged tiles the run skipped
 
 
+def warn_damaged(pack, shown: int = 20) -> None:
+    """One warning naming the damaged tiles a run skipped (none: nothing)."""
+    if not pack.damaged:
+        return
+    ids = sorted(pack.damaged)
+    listed = ", ".join(f"{i} ({pack.damaged[i]})" for i in ids[:shown])
+    more = f", and {len(ids) - shown} more" if len(ids) > shown else ""
+    logger.warning("%s: %d damaged tile(s) skipped: %s%s", pack.path, len(ids), listed, more)
+
+
+def damaged_error(pack_path, damaged: Mapping) -> DamagedPackError:
+    """What the run ends with when it skipped damaged tiles (exit status 3)."""
+    return DamagedPackError(f"pack {pack_path} is damaged ({len(damaged)} tiles): run "
+                            f"`mapdb verify {pack_path}`")
+
+
 def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path] = None,
           kml: Optional[Path] = None, gpx: Optional[Path] = None, conf: ConfLike = None,
           profile: bool = False, threads: Optional[int] = None, device: str = "cpu",
@@ -368,22 +384,6 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
             warn_damaged(loc.pack)
     return QueryResult(writer.rows, fixes_path, time.perf_counter() - t0, run,
                        dict(loc.pack.damaged))
-
-
-def warn_damaged(pack, shown: int = 20) -> None:
-    """One warning naming the damaged tiles a run skipped (none: nothing)."""
-    if not pack.damaged:
-        return
-    ids = sorted(pack.damaged)
-    listed = ", ".join(f"{i} ({pack.damaged[i]})" for i in ids[:shown])
-    more = f", and {len(ids) - shown} more" if len(ids) > shown else ""
-    logger.warning("%s: %d damaged tile(s) skipped: %s%s", pack.path, len(ids), listed, more)
-
-
-def damaged_error(pack_path, damaged: Mapping) -> DamagedPackError:
-    """What the run ends with when it skipped damaged tiles (exit status 3)."""
-    return DamagedPackError(f"pack {pack_path} is damaged ({len(damaged)} tiles): run "
-                            f"`mapdb verify {pack_path}`")
 
 
 def _progress(frames: list, enabled: bool):
