@@ -25,6 +25,23 @@ def collect() -> list[str]:
     return [ln for ln in out.stdout.splitlines() if "::" in ln]
 
 
+# files whose cases are named by behaviour: their class, and the command read off the case
+FILE_CLASS = {"test_bounds.py": "bounds", "test_manifest.py": "manifest",
+              "test_pack_damage.py": "damage"}
+COMMANDS = ("build", "query", "run", "simulate", "flight", "demo", "eval", "info", "verify")
+
+
+def _classify(node: str) -> tuple[str, str]:
+    path, name = node.split("::", 1)
+    cls = FILE_CLASS.get(Path(path).name, "other")
+    param = name[name.index("[") + 1:] if "[" in name else ""
+    words = re.findall(r"[a-z]+", param.lower()) + re.findall(r"[a-z]+", name.split("[")[0])
+    command = next((w for w in words if w in COMMANDS), None)
+    if command is None:
+        command = "run" if "live_run" in name else "library"
+    return command, cls
+
+
 def table(nodes: list[str]) -> str:
     counts: Counter = Counter()
     for node in nodes:
@@ -32,7 +49,7 @@ def table(nodes: list[str]) -> str:
         if m:
             counts[(m.group(1), m.group(2))] += 1
         else:
-            counts[(Path(node.split("::")[0]).stem.removeprefix("test_"), "other")] += 1
+            counts[_classify(node)] += 1
     commands = sorted({c for c, _ in counts})
     classes = sorted({k for _, k in counts})
     lines = ["| command | " + " | ".join(classes) + " | total |",
