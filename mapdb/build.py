@@ -32,6 +32,14 @@ from mapdb.types import Tile
 logger = logging.getLogger(__name__)
 
 JPEG_QUALITY = 90  # tile imagery; fine matching at 0.5 m/px is insensitive above ~85
+# Storage encodings (benchmarks/size.md measures each: MB/km² and SR side by side). The fine
+# matcher sees the tiles in grey (XFeat averages the channels), so chroma detail buys nothing.
+DENSE_DTYPE = "float16"
+IMAGE_FORMAT = "jpeg"
+CHROMA = "4:4:4"
+CHROMAS = ("4:4:4", "4:2:0")
+# `--compact`: the smallest combination measured, its SR in benchmarks/size.md
+COMPACT = {"dense_dtype": "int4", "image_format": "webp", "jpeg_quality": 70, "chroma": "4:2:0"}
 RESERVE_MARGIN = 1 << 20  # bytes beyond a batch's own that must be writable before it is written
 
 
@@ -39,13 +47,47 @@ def partial_path(pack: Path) -> Path:
     return pack.with_name(pack.name + ".partial")
 
 
-def encode_jpeg(array: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
+def encode_jpeg(array: np.ndarray, quality: int = JPEG_QUALITY, image_format: str = IMAGE_FORMAT,
+                chroma: str = CHROMA) -> bytes:
+    """One tile's image file: JPEG (chroma 4:4:4 or 4:2:0) or lossy WebP (always 4:2:0)."""
     from PIL import Image
 
     buf = io.BytesIO()
     # Fixed encoder settings keep the bytes identical between an interrupted and a full build.
-    Image.fromarray(array).save(buf, format="JPEG", quality=quality, subsampling=0, optimize=False)
+    if image_format == "webp":
+        Image.fromarray(array).save(buf, format="WEBP", quality=quality, method=4)
+    else:
+        Image.fromarray(array).save(buf, format="JPEG", quality=quality, optimize=False,
+                                    subsampling=0 if chroma == "4:4:4" else 2)
     return buf.getvalue()
+
+
+def resolve_encoding(compact: bool, dense_dtype: Optional[str], image_format: Optional[str],
+                     jpeg_quality: Optional[int], chroma: Optional[str]) -> dict:
+    """The storage encoding of a build: the defaults, or `COMPACT`'s with `compact`, each
+    overridden by a value given; refused with one line when out of range."""
+    from mapdb.pack import DENSE_DTYPES, IMAGE_FORMATS
+
+    base = dict(COMPACT) if compact else {"dense_dtype": DENSE_DTYPE, "image_format": IMAGE_FORMAT,
+                                          "jpeg_quality": JPEG_QUALITY, "chroma": CHROMA}
+    given = {"dense_dtype": dense_dtype, "image_format": image_format,
+             "jpeg_quality": jpeg_quality, "chroma": chroma}
+    enc = {**base, **{k: v for k, v in given.items() if v is not None}}
+    if enc["dense_dtype"] not in DENSE_DTYPES:
+        raise InputError(f"--dense must be one of {', '.join(DENSE_DTYPES)}, "
+                         f"got {enc['dense_dtype']!r}")
+    if enc["image_format"] not in IMAGE_FORMATS:
+        raise InputError(f"--image-format must be one of {', '.join(IMAGE_FORMATS)}, "
+                         f"got {enc['image_format']!r}")
+    if enc["chroma"] not in CHROMAS:
+        raise InputError(f"--chroma must be one of {', '.join(CHROMAS)}, got {enc['chroma']!r}")
+    q = enc["jpeg_quality"]
+    if isinstance(q, bool) or not isinstance(q, (int, np.integer)) or not 1 <= q <= 100:
+        raise InputError(f"--image-quality must be an integer 1..100, got {q!r}")
+    if enc["image_format"] == "webp":
+        enc["chroma"] = "4:2:0"  # lossy WebP has no other
+    enc["jpeg_quality"] = int(q)
+    return enc
 
 
 def keep_tile(tile: Tile, min_valid: float, source_valid_px: Optional[float]) -> bool:
@@ -105,15 +147,19 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
           min_valid: float = 0.5, bands: Optional[list[int]] = None, preset: str = "xfeat",
           weights: Optional[Path] = None, index: str = "auto", batch_size: int = 8,
           threads: Optional[int] = None, device: str = "cpu", overwrite: bool = False,
-          bounds_lonlat: Optional[tuple] = None, jpeg_quality: int = JPEG_QUALITY,
+          bounds_lonlat: Optional[tuple] = None, jpeg_quality: Optional[int] = None,
           progress: bool = True, pretrained: bool = True, dem: Optional[Path] = None,
-          dem_scale: float = 1.0, force: bool = False) -> Path:
+          dem_scale: float = 1.0, force: bool = False, compact: bool = False,
+          dense_dtype: Optional[str] = None, image_format: Optional[str] = None,
+          chroma: Optional[str] = None) -> Path:
     """Build `pack` from `inputs`; resumes `pack.partial` when a previous run was interrupted.
 
     `dem`: a terrain model (any CRS and resolution; values x `dem_scale` = metres) whose heights
     each tile stores on a small grid, so the query solves camera poses over relief.
     The plan (tiles, pack size, memory, time: `mapdb.plan`) is logged before any tile is made,
     and a plan that would not fit the disk or the memory is refused (PlanError) unless `force`.
+    Storage (`resolve_encoding`): `dense_dtype` float16 / int8 / int4 (per-cell scale),
+    `image_format` jpeg / webp at `jpeg_quality` with `chroma`; `compact` starts from `COMPACT`.
     Returns the path of the finished pack.
     """
     from mapdb import extract, geo, tiling
@@ -133,6 +179,8 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     tiling.stride_px(tile_px, overlap)  # the one overlap check, before any file is opened
     if batch_size < 1:
         raise InputError(f"--batch-size must be at least 1, got {batch_size}")
+    enc = resolve_encoding(compact, dense_dtype, image_format, jpeg_quality, chroma)
+    jpeg_quality = enc["jpeg_quality"]
 
     mosaics = [tiling.open_mosaic(p, bands) for p in inputs]
     wcrs = tiling.working_crs(mosaics, crs)
@@ -155,7 +203,9 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     build_args = {"crs": crs, "gsd": gsds, "tile_px": tile_px, "overlap": overlap,
                   "min_valid": min_valid, "bands": bands, "preset": preset, "index": index,
                   "batch_size": batch_size, "bounds_lonlat": bounds_lonlat,
-                  "jpeg_quality": jpeg_quality,
+                  "jpeg_quality": jpeg_quality, "compact": compact,
+                  "dense_dtype": enc["dense_dtype"], "image_format": enc["image_format"],
+                  "chroma": enc["chroma"],
                   "dem": None if dem is None else str(dem), "dem_scale": dem_scale}
     dense_cells = tile_px // minfo["dense_stride"]
     manifest = {
@@ -173,6 +223,8 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
         "build_args": build_args,
         "inputs": input_records,
         "jpeg_quality": jpeg_quality,
+        "encoding": {"dense": enc["dense_dtype"], "image": enc["image_format"],
+                     "quality": jpeg_quality, "chroma": enc["chroma"]},
         "area_km2": float(sum(m.valid_area_m2 for m in mosaics) / 1e6),
         "dem": None if terrain_dem is None else _dem_record(terrain_dem),
     }
@@ -185,7 +237,8 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     try:
         writer = PackWriter.open(part, manifest, tile_px=tile_px, global_dim=minfo["global_dim"],
                                  dense_shape=(dense_cells, dense_cells, minfo["dense_dim"]),
-                                 fingerprint=fp, height_grid=_grid(terrain_dem))
+                                 fingerprint=fp, height_grid=_grid(terrain_dem),
+                                 dense_dtype=enc["dense_dtype"])
     except OSError as exc:
         raise write_error(exc, part) from None
     start = writer.last_candidate + 1
@@ -216,13 +269,13 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
                     if keep_tile(tile, min_valid, source_valid_px[(spec.source, spec.level)]):
                         batch.append((spec.index, tile))
                     if len(batch) == batch_size:
-                        _write_batch(writer, model, batch, wcrs, device, jpeg_quality, terrain_dem)
+                        _write_batch(writer, model, batch, wcrs, device, enc, terrain_dem)
                         kept_this_run += len(batch)
                         batch = []
                         rate = kept_this_run / (time.perf_counter() - t0)
                         bar.set_postfix_str(f"{rate:.1f} tiles/s")
             if batch:
-                _write_batch(writer, model, batch, wcrs, device, jpeg_quality, terrain_dem)
+                _write_batch(writer, model, batch, wcrs, device, enc, terrain_dem)
                 kept_this_run += len(batch)
     except OSError as exc:
         writer.close()
@@ -302,7 +355,7 @@ def _dem_record(dem) -> dict:
             "grid": terrain.GRID}
 
 
-def _write_batch(writer, model, batch: list[tuple[int, Tile]], crs, device: str, quality: int,
+def _write_batch(writer, model, batch: list[tuple[int, Tile]], crs, device: str, enc: dict,
                  dem=None) -> None:
     from mapdb import extract, geo
 
@@ -319,8 +372,11 @@ def _write_batch(writer, model, batch: list[tuple[int, Tile]], crs, device: str,
         "valid": np.array([tl.valid_fraction for tl in tiles], np.float32),
         "candidate": np.array([i for i, _ in batch], np.int64),
         "global": feats["global"].astype(np.float32),
-        "dense": feats["dense"].astype(np.float16),
-        "jpeg": [encode_jpeg(tl.array, quality) for tl in tiles],
+        # quantized packs code the float32 features themselves (PackWriter), not a float16 copy
+        "dense": feats["dense"].astype(np.float16 if enc["dense_dtype"] == "float16"
+                                       else np.float32),
+        "jpeg": [encode_jpeg(tl.array, enc["jpeg_quality"], enc["image_format"], enc["chroma"])
+                 for tl in tiles],
         "mask": np.stack([tl.mask for tl in tiles]),
         **({} if dem is None else {"height": _heights(dem, crs, tiles)}),
     }

@@ -257,12 +257,24 @@ def main(verbose: int, quiet: int) -> None:
               show_default=True, help="Multiply DEM values by this to get metres (0.3048 for feet).")
 @click.option("--force", is_flag=True, help="Build even when the plan (printed first) does not "
               "fit the free disk or the available memory.")
+@click.option("--compact", is_flag=True, help="Smallest pack: int4 features and WebP tiles "
+              "(benchmarks/size.md: MB/km² and SR of each encoding); the options below override it.")
+@click.option("--dense", "dense_dtype", type=click.Choice(["float16", "int8", "int4"]),
+              default=None, help="Dense feature storage (default float16; int8 / int4 with a "
+              "per-cell scale).")
+@click.option("--image-format", type=click.Choice(["jpeg", "webp"]), default=None,
+              help="Tile imagery format (default jpeg).")
+@click.option("--image-quality", type=click.IntRange(1, 100), default=None,
+              help="Tile imagery encoder quality (default 90).")
+@click.option("--chroma", type=click.Choice(["4:4:4", "4:2:0"]), default=None,
+              help="JPEG chroma subsampling (default 4:4:4; WebP is always 4:2:0).")
 @threads_opt
 @device_opt
 @overwrite_opt
 @clean_errors(interrupted=RESUME_HINT)
 def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, weights, index_kind,
-          batch_size, dem, dem_scale, force, threads, device, overwrite):
+          batch_size, dem, dem_scale, force, threads, device, overwrite, compact=False,
+          dense_dtype=None, image_format=None, image_quality=None, chroma=None):
     """Build a pack from GeoTIFF mosaics (or VRTs).
 
     \b
@@ -276,7 +288,9 @@ def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, we
     out = run_build(list(inputs), pack, crs=crs, gsd=gsd, tile_px=tile_px, overlap=overlap,
                     min_valid=min_valid, bands=bands, preset=preset, weights=weights,
                     index=index_kind, batch_size=batch_size, threads=threads, device=device,
-                    overwrite=overwrite, dem=dem, dem_scale=dem_scale, force=force)
+                    overwrite=overwrite, dem=dem, dem_scale=dem_scale, force=force,
+                    compact=compact, dense_dtype=dense_dtype, image_format=image_format,
+                    jpeg_quality=image_quality, chroma=chroma)
     click.echo(format_info(info(out)))
 
 

@@ -35,10 +35,12 @@ from mapdb.types import Tile, TileSpec
 
 logger = logging.getLogger(__name__)
 
-# 2: optional per-tile terrain heights (tiles/height); 3: per-tile CRC32 (tiles/crc). 1 and 2 still
-# open (their tiles cannot be checked at query time: a logged note; DESIGN.md).
-SCHEMA_VERSION = 3
-READABLE_VERSIONS = (1, 2, 3)
+# 2: optional per-tile terrain heights (tiles/height); 3: per-tile CRC32 (tiles/crc); 4: dense
+# features quantized to int8 or int4 with a per-cell scale (features/dense_scale). A pack with
+# float16 features is still written as 3 (a schema-3 reader reads it); 1 and 2 still open (their
+# tiles cannot be checked at query time: a logged note; DESIGN.md).
+SCHEMA_VERSION = 4  # the newest layout this mapdb writes (see `schema_for`)
+READABLE_VERSIONS = (1, 2, 3, 4)
 MANIFEST_SCHEMA = "manifest.schema.json"  # in mapdb/data/, identical to schemas/
 FORMAT = "mapdb-pack"  # root attribute `format`: tells a pack from any other HDF5 file
 # v108: attributes larger than 64 KiB (the manifest); not v110, whose superblock marks a file
@@ -80,6 +82,13 @@ HEIGHT = "tiles/height"  # (N, G, G) float32, G = mapdb.terrain.GRID; metres
 HEIGHT_COLUMN = (HEIGHT, np.dtype("<f4"), "height")
 # schema 3: CRC32 of each tile's stored rows, `tile_crc` (what a query reads of the tile)
 CRC = "tiles/crc"  # (N,) uint32
+# schema 4: quantized dense features (`mapdb build --dense int8|int4`): /features/dense holds the
+# integer codes (int8: i1 (N, h, w, C); int4: two codes a byte, u1 (N, h, w, C/2)) and this the
+# per-cell scale, value = code x scale (`dequantize_dense`)
+DENSE_SCALE = "features/dense_scale"  # (N, h, w) float16
+DENSE_DTYPES = ("float16", "int8", "int4")
+DENSE_LEVELS = {"int8": 127, "int4": 7}  # largest code magnitude (symmetric: -L..L)
+IMAGE_FORMATS = ("jpeg", "webp")  # tile imagery files in /imagery/jpeg (Pillow decodes either)
 ROW_DATASETS = tuple(c[0] for c in COLUMNS.values()) + (JPEG_OFFSET, JPEG_LENGTH)
 DATASETS = ROW_DATASETS + (JPEG_BYTES, INDEX)
 BATCH_KEYS = tuple(COLUMNS) + ("jpeg",)
@@ -105,18 +114,63 @@ def _le_bytes(arr: Any, dtype: str) -> bytes:
 
 
 def tile_crc(transform: np.ndarray, jpeg: bytes, mask: np.ndarray, dense: np.ndarray,
-             height: Optional[np.ndarray] = None) -> int:
-    """CRC32 of one tile's stored rows, in this order: its `/tiles/transform` row (f8), its JPEG
-    file, its `/imagery/mask` row (bit-packed u1), its `/features/dense` row (f2) and, in a pack
-    with terrain, its `/tiles/height` row (f4), all little-endian C order. It depends on the
-    content only, not on the row number, so merging or subsetting packs copies it as it is."""
+             height: Optional[np.ndarray] = None, dense_scale: Optional[np.ndarray] = None) -> int:
+    """CRC32 of one tile's stored rows, in this order: its `/tiles/transform` row (f8), its image
+    file, its `/imagery/mask` row (bit-packed u1), its `/features/dense` row as stored (f2, or the
+    i1 / u1 codes of a quantized pack), in a quantized pack its `/features/dense_scale` row (f2)
+    and, in a pack with terrain, its `/tiles/height` row (f4), all little-endian C order. It
+    depends on the content only, not on the row number, so merging or subsetting packs copies it
+    as it is."""
     c = zlib.crc32(_le_bytes(transform, "<f8"))
     c = zlib.crc32(bytes(jpeg), c)
     c = zlib.crc32(_le_bytes(mask, "u1"), c)
-    c = zlib.crc32(_le_bytes(dense, "<f2"), c)
+    dense = np.asarray(dense)
+    c = zlib.crc32(_le_bytes(dense, dense.dtype.str if dense.dtype.kind in "iu" else "<f2"), c)
+    if dense_scale is not None:
+        c = zlib.crc32(_le_bytes(dense_scale, "<f2"), c)
     if height is not None:
         c = zlib.crc32(_le_bytes(height, "<f4"), c)
     return c & 0xFFFFFFFF
+
+
+def schema_for(dense_dtype: str) -> int:
+    """The schema version a pack with this dense encoding is written as: 3 for float16 (the
+    layout a schema-3 reader knows), 4 for quantized features (a schema-3 reader would misread
+    the integer codes as values, so it must refuse the pack)."""
+    return 3 if dense_dtype == "float16" else 4
+
+
+def quantize_dense(dense: np.ndarray, dtype: str) -> tuple[np.ndarray, np.ndarray]:
+    """(..., C) float features -> (codes, scale): per cell (per spatial position) one float16
+    scale = max |x| / L and codes round(x / scale) in -L..L (L = 127 for int8, 7 for int4).
+    int4 codes are packed two a byte, channel 2k in the high nibble, 2k+1 in the low, each in
+    two's complement. Every value comes back within scale / 2 (`dequantize_dense`)."""
+    levels = DENSE_LEVELS[dtype]
+    x = np.asarray(dense, np.float32)
+    if dtype == "int4" and x.shape[-1] % 2:
+        raise ValueError(f"int4 dense features need an even channel count, got {x.shape[-1]}")
+    scale = (np.abs(x).max(axis=-1) / levels).astype(np.float16)
+    s = scale.astype(np.float32)
+    s[~(s > 0)] = 1.0  # an all-zero cell (or one whose scale underflows) codes as zeros
+    q = np.clip(np.rint(x / s[..., None]), -levels, levels).astype(np.int8)
+    if dtype == "int4":
+        u = q.view(np.uint8) & 0x0F
+        q = ((u[..., 0::2] << 4) | u[..., 1::2]).astype(np.uint8)
+    return np.ascontiguousarray(q), scale
+
+
+def dequantize_dense(codes: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """float32 features from `quantize_dense`'s codes (int8: i1; int4: packed u1) and scale."""
+    codes = np.asarray(codes)
+    if codes.dtype == np.uint8:  # int4: two nibbles a byte, sign-extended
+        hi = (codes >> 4).astype(np.int8)
+        lo = (codes & 0x0F).astype(np.int8)
+        q = np.empty((*codes.shape[:-1], 2 * codes.shape[-1]), np.int8)
+        q[..., 0::2] = np.where(hi > 7, hi - 16, hi)
+        q[..., 1::2] = np.where(lo > 7, lo - 16, lo)
+    else:
+        q = codes
+    return q.astype(np.float32) * np.asarray(scale, np.float32)[..., None]
 
 
 def _row_chunk(row_shape: tuple, dtype: np.dtype) -> int:
@@ -150,13 +204,24 @@ def _walk_datasets(f: h5py.File) -> list[str]:
     return sorted(names)
 
 
-def _columns(row_shapes: dict) -> dict:
-    """The per-tile columns a pack with these row shapes holds (heights only when asked for)."""
-    return {**COLUMNS, **({"height": HEIGHT_COLUMN} if "height" in row_shapes else {})}
+def _columns(row_shapes: dict, dense_dtype: str = "float16") -> dict:
+    """The per-tile columns a pack with these row shapes holds (heights only when asked for;
+    quantized dense features as their codes plus the per-cell scale)."""
+    cols = {**COLUMNS, **({"height": HEIGHT_COLUMN} if "height" in row_shapes else {})}
+    if dense_dtype != "float16":
+        code = np.dtype("i1") if dense_dtype == "int8" else np.dtype("u1")
+        cols["dense"] = (COLUMNS["dense"][0], code, "dense")
+        cols["dense_scale"] = (DENSE_SCALE, np.dtype("<f2"), "dense_scale")
+    return cols
 
 
 def _row_datasets(f: h5py.File) -> tuple:
-    return ROW_DATASETS + tuple(n for n in (HEIGHT, CRC) if n in f)
+    return ROW_DATASETS + tuple(n for n in (HEIGHT, CRC, DENSE_SCALE) if n in f)
+
+
+def dense_encoding(dtype: np.dtype) -> str:
+    """The `DENSE_DTYPES` name of a stored /features/dense dtype."""
+    return {"f": "float16", "i": "int8", "u": "int4"}[np.dtype(dtype).kind]
 
 
 class PackWriter:
@@ -168,12 +233,15 @@ class PackWriter:
             continues with the candidate after it.
     """
 
-    def __init__(self, f: h5py.File, path: Path, manifest: dict, row_shapes: dict) -> None:
+    def __init__(self, f: h5py.File, path: Path, manifest: dict, row_shapes: dict,
+                 dense_dtype: str = "float16") -> None:
         self._f = f
         self.path = path
         self._manifest = dict(manifest)
-        self._row_shapes = row_shapes  # batch key -> row shape
-        self._columns = _columns(row_shapes)
+        self._row_shapes = row_shapes  # batch key -> row shape (as given: dense unquantized)
+        self.dense_dtype = dense_dtype
+        self._schema = schema_for(dense_dtype)
+        self._columns = _columns(row_shapes, dense_dtype)
         self.committed = int(f.attrs["committed"])
         self.last_candidate = int(f.attrs["last_candidate"])
         self._blob_end = 0
@@ -185,31 +253,39 @@ class PackWriter:
     @classmethod
     def open(cls, partial_path: Path, manifest: dict, *, tile_px: int, global_dim: int,
              dense_shape: tuple[int, int, int], fingerprint: str,
-             height_grid: int = 0) -> "PackWriter":
+             height_grid: int = 0, dense_dtype: str = "float16") -> "PackWriter":
         """Create `partial_path`, or resume it when it holds a build with the same fingerprint.
 
         A partial file from another build (different fingerprint or shapes) or one that cannot be
         opened is replaced, with a warning. Rows beyond the committed count are dropped.
+        `dense_dtype`: how /features/dense is stored (`DENSE_DTYPES`; int8 / int4 quantize the
+        float features `append` is given, with a per-cell scale).
         """
         path = Path(partial_path)
         check_outputs({"partial pack": path}, overwrite=True, error=PackError)
         mask_shape = (int(tile_px), math.ceil(int(tile_px) / 8))
         if len(dense_shape) != 3:
             raise ValueError(f"dense_shape must be (h, w, C), got {dense_shape}")
+        if dense_dtype not in DENSE_DTYPES:
+            raise ValueError(f"dense_dtype must be one of {DENSE_DTYPES}, got {dense_dtype!r}")
+        if dense_dtype == "int4" and int(dense_shape[2]) % 2:
+            raise ValueError(f"int4 dense features need an even channel count, got {dense_shape}")
         named = {"global": (int(global_dim),), "dense": tuple(int(v) for v in dense_shape),
                  "mask": mask_shape}
         row_shapes = {k: named[v[2]] if isinstance(v[2], str) else v[2] for k, v in COLUMNS.items()}
         if height_grid:
             row_shapes["height"] = (int(height_grid), int(height_grid))
+        if dense_dtype != "float16":
+            row_shapes["dense_scale"] = row_shapes["dense"][:2]
         layout = {"tile_px": int(tile_px), "global_dim": int(global_dim),
                   "dense_shape": list(row_shapes["dense"]), "fingerprint": str(fingerprint),
-                  "height_grid": int(height_grid)}
+                  "height_grid": int(height_grid), "dense_dtype": dense_dtype}
 
         f = None
         try:
             f = cls._resume(path, layout) if path.exists() else None
             if f is None:
-                f = cls._create(path, layout, row_shapes)
+                f = cls._create(path, layout, row_shapes, dense_dtype)
             f.attrs["manifest"] = dumps_manifest(manifest)
             f.attrs["state"] = "partial"
             f.flush()
@@ -218,7 +294,7 @@ class PackWriter:
             if f is not None:
                 _close_quietly(f)
             raise write_error(exc, path) from None
-        writer = cls(f, path, manifest, row_shapes)
+        writer = cls(f, path, manifest, row_shapes, dense_dtype)
         if writer.committed:
             logger.info("resuming %s at row %d (candidate %d)", path, writer.committed,
                         writer.last_candidate + 1)
@@ -239,7 +315,7 @@ class PackWriter:
             a = f.attrs
             # "complete": finalized but not yet renamed; resuming it re-finalizes the same rows.
             same = (a.get("format") == FORMAT and a.get("state") in ("partial", "complete")
-                    and int(a.get("schema_version", -1)) == SCHEMA_VERSION
+                    and int(a.get("schema_version", -1)) == schema_for(layout["dense_dtype"])
                     and all(_attr_equal(a.get(k), v) for k, v in layout.items())
                     and all(name in f for name in DATASETS[:-1] + (CRC,)))
             if not same:
@@ -273,25 +349,31 @@ class PackWriter:
             raise
 
     @staticmethod
-    def _create(path: Path, layout: dict, row_shapes: dict) -> h5py.File:
+    def _create(path: Path, layout: dict, row_shapes: dict, dense_dtype: str) -> h5py.File:
         f = h5py.File(path, "w", libver=LIBVER)
         try:
             f.attrs["format"] = FORMAT
-            f.attrs["schema_version"] = SCHEMA_VERSION
+            f.attrs["schema_version"] = schema_for(dense_dtype)
             f.attrs["state"] = "partial"
             f.attrs["committed"] = 0
             f.attrs["last_candidate"] = -1
             for k, v in layout.items():
                 f.attrs[k] = v
-            for key, (name, dtype, _) in _columns(row_shapes).items():
+            for key, (name, dtype, _) in _columns(row_shapes, dense_dtype).items():
                 shape = row_shapes[key]
-                per_tile = key in ("dense", "mask")  # big rows: one tile per chunk
+                if key == "dense" and dense_dtype == "int4":
+                    shape = (*shape[:2], shape[2] // 2)  # two codes a byte
+                per_tile = key in ("dense", "mask", "dense_scale")  # read with its tile's rows
                 chunks = (1, *shape) if per_tile else (_row_chunk(shape, dtype), *shape)
                 level = GZIP_LEVEL_DENSE if key == "dense" else GZIP_LEVEL
                 f.create_dataset(name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtype,
                                  chunks=chunks, compression="gzip", compression_opts=level,
                                  shuffle=dtype.itemsize > 1)
             f[COLUMNS["mask"][0]].attrs["encoding"] = "numpy.packbits(axis=-1, bitorder='big')"
+            if dense_dtype != "float16":  # documentation: the reader goes by the dtype
+                f[COLUMNS["dense"][0]].attrs["encoding"] = (
+                    f"{dense_dtype} codes x /{DENSE_SCALE} (per cell)"
+                    + (", two a byte, high nibble first" if dense_dtype == "int4" else ""))
             f[COLUMNS["mask"][0]].attrs["width"] = int(layout["tile_px"])
             f.create_dataset(JPEG_BYTES, shape=(0,), maxshape=(None,), dtype="u1",
                              chunks=(BLOB_CHUNK,))  # JPEG does not compress further
@@ -314,7 +396,15 @@ class PackWriter:
         b = len(batch["jpeg"])
         cols = {}
         for key, (_, dtype, _) in self._columns.items():
+            if key == "dense_scale":
+                continue  # made with the codes, below
             arr = np.asarray(batch[key])
+            if key == "dense" and self.dense_dtype != "float16":
+                if arr.shape != (b, *self._row_shapes["dense"]):
+                    raise ValueError(f"pack batch 'dense' must have shape "
+                                     f"{(b, *self._row_shapes['dense'])}, got {arr.shape}")
+                cols["dense"], cols["dense_scale"] = quantize_dense(arr, self.dense_dtype)
+                continue
             if key == "mask":
                 if arr.shape != (b, self._row_shapes["mask"][0], self._row_shapes["mask"][0]):
                     raise ValueError(f"pack batch 'mask' must be ({b}, S, S) with S = tile_px, "
@@ -348,9 +438,10 @@ class PackWriter:
         offsets = self._blob_end + np.concatenate([[0], np.cumsum(lengths)[:-1]])
         cols[JPEG_OFFSET] = offsets.astype("<i8")
         cols[JPEG_LENGTH] = lengths.astype("<i4")
-        heights = cols.get("height")
+        heights, scales = cols.get("height"), cols.get("dense_scale")
         cols[CRC] = np.array([tile_crc(cols["transform"][j], jpegs[j], cols["mask"][j],
-                                       cols["dense"][j], None if heights is None else heights[j])
+                                       cols["dense"][j], None if heights is None else heights[j],
+                                       None if scales is None else scales[j])
                               for j in range(b)], "<u4")
         start, stop = self.committed, self.committed + b
         blob_stop = self._blob_end + int(lengths.sum())
@@ -385,7 +476,7 @@ class PackWriter:
         The caller then renames the partial file to the final pack name.
         """
         final = {**self._manifest, **manifest_update}
-        final["schema_version"] = SCHEMA_VERSION
+        final["schema_version"] = self._schema
         final.setdefault("mapdb_version", __version__)
         final.setdefault("created", datetime.now(timezone.utc).isoformat(timespec="seconds"))
         final["tile_px"] = int(self._row_shapes["mask"][0])
@@ -534,6 +625,12 @@ class Pack:
         if missing:
             raise PackError(f"{p} lacks dataset(s) {', '.join('/' + n for n in missing)}; the pack "
                             f"is corrupt, rebuild it")
+        dense = f[COLUMNS["dense"][0]]
+        if dense.dtype.kind not in "fiu" or (dense.dtype.kind in "iu") != (DENSE_SCALE in f) \
+                or (dense.dtype.kind in "iu" and version < 4):
+            raise PackError(f"{p} has /{COLUMNS['dense'][0]} of dtype {dense.dtype} "
+                            f"{'with' if DENSE_SCALE in f else 'without'} /{DENSE_SCALE} in a "
+                            f"schema {version} pack; the pack is corrupt, rebuild it")
         rows = {n: f[n].shape[0] for n in _row_datasets(f)}
         if len(set(rows.values())) != 1:
             raise PackError(f"{p} has columns of different lengths {rows}; the pack is corrupt, "
@@ -581,7 +678,8 @@ class Pack:
                 "jpeg": self._read(JPEG_BYTES, slice(off, off + n)).tobytes(),
                 "mask": self._read(COLUMNS["mask"][0], i),
                 "dense": self._read(COLUMNS["dense"][0], i),
-                "height": self._read(HEIGHT, i) if HEIGHT in self._f else None}
+                "height": self._read(HEIGHT, i) if HEIGHT in self._f else None,
+                "dense_scale": self._read(DENSE_SCALE, i) if self.dense_quantized else None}
 
     def _crc_of(self, i: int) -> Optional[int]:
         """The stored CRC of tile `i`; None when it cannot be read (its chunk is damaged)."""
@@ -746,14 +844,30 @@ class Pack:
         return Tile(spec=spec, crs=self.crs, array=rgb, mask=self.mask(i))
 
     def dense(self, ids: Sequence[int] | np.ndarray) -> np.ndarray:
-        """(k, h, w, C) float32 dense features of tiles `ids` (any order, repeats allowed)."""
+        """(k, h, w, C) float32 dense features of tiles `ids` (any order, repeats allowed);
+        quantized features (schema 4) come back decoded (`dequantize_dense`)."""
         ids = np.asarray(ids, np.int64).reshape(-1)
         name = COLUMNS["dense"][0]
-        out = np.empty((len(ids), *self._f[name].shape[1:]), np.float32)
+        h, w, c = self._f[name].shape[1:]
+        out = np.empty((len(ids), h, w, 2 * c if self.dense_dtype == "int4" else c), np.float32)
         for j, i in enumerate(ids):
             rows = self._sound(self._row(i))
-            out[j] = rows["dense"] if rows is not None else self._read(name, int(i))
+            if rows is None:
+                rows = {"dense": self._read(name, int(i)),
+                        "dense_scale": self._read(DENSE_SCALE, int(i))
+                        if self.dense_quantized else None}
+            out[j] = (dequantize_dense(rows["dense"], rows["dense_scale"]) if self.dense_quantized
+                      else rows["dense"])
         return out
+
+    @cached_property
+    def dense_dtype(self) -> str:
+        """How /features/dense is stored: float16, int8 or int4 (`DENSE_DTYPES`)."""
+        return dense_encoding(self._f[COLUMNS["dense"][0]].dtype)
+
+    @property
+    def dense_quantized(self) -> bool:
+        return self.dense_dtype != "float16"
 
     @property
     def has_heights(self) -> bool:
@@ -907,7 +1021,24 @@ def info(path: Path) -> dict:
             "schema_version": m.get("schema_version"),
             "jpeg_quality": m.get("jpeg_quality"),
             "inputs": [i.get("path") for i in m.get("inputs", [])],
+            "encoding": m.get("encoding") or {"dense": p.dense_dtype, "image": "jpeg",
+                                              "quality": m.get("jpeg_quality"), "chroma": "4:4:4"},
+            "storage": storage(p._f),
         }
+
+
+# what `mapdb info` reports the bytes of: group -> the datasets in it
+STORAGE_GROUPS = {"dense": (COLUMNS["dense"][0], DENSE_SCALE), "imagery": (JPEG_BYTES,),
+                  "global": (COLUMNS["global"][0],), "index": (INDEX,)}
+
+
+def storage(f: h5py.File) -> dict:
+    """Bytes each part of a pack takes in the file (compressed, as stored): dense features,
+    tile imagery, global descriptors, the index and everything else (`other`)."""
+    sizes = {n: int(f[n].id.get_storage_size()) for n in _walk_datasets(f)}
+    out = {g: sum(sizes.pop(n, 0) for n in names) for g, names in STORAGE_GROUPS.items()}
+    out["other"] = sum(sizes.values())
+    return out
 
 
 def _human_bytes(n: float) -> str:
@@ -935,6 +1066,10 @@ def format_info(d: dict) -> str:
     overlap = f", {d['overlap']:.0%} overlap" if d.get("overlap") is not None else ""
     idx = d.get("index") or {}
     counts = d.get("counts") or {}
+    enc, st = d.get("encoding") or {}, d.get("storage") or {}
+    area = d.get("area_km2") or 0
+    parts = ", ".join(f"{k} {_human_bytes(v)}" + (f" ({_human_bytes(v / area)}/km²)" if area else "")
+                      for k, v in st.items())
     lines = [
         f"{d['path']}: {d['tiles']} tiles over {d['area_km2']:.3g} km² in {d.get('crs')}",
         f"  levels {levels} m/px, {d['tile_px']} px tiles{overlap}; "
@@ -943,6 +1078,9 @@ def format_info(d: dict) -> str:
         f"  size {_human_bytes(d['bytes'])}{per_km2}; index {idx.get('kind')} "
         f"({idx.get('ntotal')} vectors)",
     ]
+    if st:
+        lines.append(f"  stored: {parts}; dense {enc.get('dense')}, imagery {enc.get('image')} "
+                     f"q{enc.get('quality')} {enc.get('chroma')}")
     for role, m in (d.get("models") or {}).items():
         if isinstance(m, dict):
             lines.append(_model_line(role, m))

@@ -157,7 +157,8 @@ def test_round_trip_every_column(built, batches):
         scores, top = faiss_index.search(p.index(), p.global_desc()[:3], 1)
         assert top[:, 0].tolist() == [0, 1, 2]
         m = p.manifest
-        assert m["schema_version"] == SCHEMA_VERSION and m["counts"]["tiles"] == 12
+        # float16 features: the schema-3 layout (quantized packs are 4: tests/test_size.py)
+        assert m["schema_version"] == pk.schema_for("float16") == 3 and m["counts"]["tiles"] == 12
         assert m["index"] == {"kind": "flat", "ntotal": 12}
         assert set(m["checksums"]) == set(pk.DATASETS) | {pk.CRC}
 
@@ -171,7 +172,7 @@ def test_layout_chunking_and_compression(built):
         for name in pk.ROW_DATASETS + (pk.JPEG_BYTES,):
             assert f[name].maxshape[0] is None, name
         assert f[pk.INDEX].chunks is None  # contiguous
-        assert f.attrs["schema_version"] == SCHEMA_VERSION and f.attrs["state"] == "complete"
+        assert f.attrs["schema_version"] == 3 and f.attrs["state"] == "complete"
         assert json.loads(f.attrs["manifest"])["checksums"]["tiles/transform"] == \
             pk.dataset_sha256(f["tiles/transform"])
 
@@ -264,7 +265,7 @@ def test_open_wrong_schema_version(built):
     with pytest.raises(PackError) as e:
         Pack(built)
     msg = str(e.value)
-    assert f"version {SCHEMA_VERSION + 1}" in msg and "versions [1, 2, 3]" in msg
+    assert f"version {SCHEMA_VERSION + 1}" in msg and "versions [1, 2, 3, 4]" in msg
     assert "rebuild" in msg and str(built) in msg
 
 

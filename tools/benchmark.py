@@ -661,6 +661,28 @@ def write_report(report: dict, out_dir: Path) -> tuple[Path, Path]:
     return md, js
 
 
+def with_build_opts(benches: Sequence[Benchmark], text: str,
+                    error: Callable[[str], None]) -> list[Benchmark]:
+    """--build-opts: a JSON object of build() keyword arguments added to every benchmark's pack
+    build (they enter the pack's cache key, so each setting gets its own pack)."""
+    import inspect
+
+    from mapdb.build import build
+
+    try:
+        opts = json.loads(text)
+    except ValueError as exc:
+        error(f"--build-opts: not JSON ({exc})")
+    if not isinstance(opts, dict):
+        error("--build-opts: must be a JSON object of mapdb.build.build keyword arguments")
+    known = set(inspect.signature(build).parameters) - {"inputs", "pack"}
+    unknown = sorted(set(opts) - known)
+    if unknown:
+        error(f"--build-opts: unknown key(s) {', '.join(unknown)}; build() takes "
+              f"{', '.join(sorted(known))}")
+    return [dataclasses.replace(b, build={**b.build, **opts}) for b in benches]
+
+
 def resolve_methods(text: Optional[str]) -> list[str]:
     """--methods: full names or aliases (comma separated, case-insensitive); None = all."""
     if not text:
@@ -730,6 +752,9 @@ def main(argv: Optional[list[str]] = None) -> dict:
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA, help="the shared data folder")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    ap.add_argument("--build-opts", default=None, metavar="JSON",
+                    help='mapdb.build.build keyword arguments for every pack, e.g. '
+                         '\'{"dense_dtype": "int8"}\' or \'{"compact": true}\' (benchmarks/size.md)')
     args = ap.parse_args(argv)
     if args.frames is not None and args.frames < 1:
         ap.error("--frames must be >= 1")
@@ -742,6 +767,8 @@ def main(argv: Optional[list[str]] = None) -> dict:
             ap.error(f"--benchmarks: unknown {', '.join(unknown)}; use "
                      + ", ".join(b.name for b in benches))
         benches = [b for b in benches if b.name in want]
+    if args.build_opts:
+        benches = with_build_opts(benches, args.build_opts, ap.error)
     methods = resolve_methods(args.methods)
 
     def log(msg: str) -> None:
