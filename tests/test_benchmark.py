@@ -103,3 +103,18 @@ def test_one_method_one_benchmark(bench, make_geotiff, tmp_path):
     # ... and a changed setting renders a new flight beside the old one
     changed = bench.FlightSpec("f1", flight_map, {**sim, "seed": 2, "n_frames": 1})
     assert bench.ensure_flight(changed, work, msgs.append).parent != csv_path.parent
+
+
+def test_build_opts_reach_every_pack_build_and_its_cache_key(bench, tmp_path):
+    benches = bench.default_benchmarks(tmp_path, 4)
+
+    def error(msg):
+        raise SystemExit(msg)
+
+    out = bench.with_build_opts(benches, '{"dense_dtype": "int8", "compact": true}', error)
+    assert [b.name for b in out] == [b.name for b in benches]
+    assert all(b.build["dense_dtype"] == "int8" and b.build["compact"] is True for b in out)
+    assert bench._key(out[0].build) != bench._key(benches[0].build)  # its own cached pack
+    for bad, why in (("[1]", "JSON object"), ("{", "not JSON"), ('{"dense": 1}', "unknown key")):
+        with pytest.raises(SystemExit, match=why):
+            bench.with_build_opts(benches, bad, error)
