@@ -32,9 +32,10 @@ from mapdb.types import Tile
 logger = logging.getLogger(__name__)
 
 JPEG_QUALITY = 90  # tile imagery; fine matching at 0.5 m/px is insensitive above ~85
-# Storage encodings (benchmarks/size.md measures each: MB/km² and SR side by side). The fine
-# matcher sees the tiles in grey (XFeat averages the channels), so chroma detail buys nothing.
-DENSE_DTYPE = "float16"
+# Storage encodings (benchmarks/size.md measures each: MB/km² and SR side by side). int8 dense
+# features (per-cell scale, cosine to float16 > 0.9998) localize every benchmark frame exactly as
+# float16 did at 0.57 of the pack size; the tile imagery stays as it was.
+DENSE_DTYPE = "int8"
 IMAGE_FORMAT = "jpeg"
 CHROMA = "4:4:4"
 CHROMAS = ("4:4:4", "4:2:0")

@@ -260,8 +260,8 @@ def main(verbose: int, quiet: int) -> None:
 @click.option("--compact", is_flag=True, help="Smallest pack: int4 features and WebP tiles "
               "(benchmarks/size.md: MB/km² and SR of each encoding); the options below override it.")
 @click.option("--dense", "dense_dtype", type=click.Choice(["float16", "int8", "int4"]),
-              default=None, help="Dense feature storage (default float16; int8 / int4 with a "
-              "per-cell scale).")
+              default=None, help="Dense feature storage (default int8 with a per-cell scale; int4 "
+              "halves it again; float16 as packs before schema 4).")
 @click.option("--image-format", type=click.Choice(["jpeg", "webp"]), default=None,
               help="Tile imagery format (default jpeg).")
 @click.option("--image-quality", type=click.IntRange(1, 100), default=None,

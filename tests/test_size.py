@@ -97,7 +97,8 @@ def test_a_quantized_pack_round_trips_through_the_writer(tmp_path, dtype):
 
 def test_encoding_options_are_checked_once():
     assert resolve_encoding(False, None, None, None, None) == {
-        "dense_dtype": "float16", "image_format": "jpeg", "jpeg_quality": 90, "chroma": "4:4:4"}
+        "dense_dtype": "int8", "image_format": "jpeg", "jpeg_quality": 90, "chroma": "4:4:4"}
+    assert resolve_encoding(False, "float16", None, None, None)["dense_dtype"] == "float16"
     c = resolve_encoding(True, None, None, None, None)
     assert c["dense_dtype"] in ("int8", "int4") and c["image_format"] == "webp"
     assert resolve_encoding(True, "int8", None, 80, None)["dense_dtype"] == "int8"
@@ -121,7 +122,8 @@ def _write_map(path: Path, rgb: np.ndarray) -> Path:
 
 @pytest.fixture(scope="module")
 def compact(tmp_path_factory):
-    """(compact pack, default pack, flight.csv) over a crop of the sample map."""
+    """(compact pack, float16 pack (today's before int8), flight.csv) over a crop of the sample
+    map."""
     if not SAMPLE.is_file():
         pytest.skip(f"{SAMPLE} missing; run python tools/make_sample_map.py")
     d = tmp_path_factory.mktemp("compact")
@@ -133,11 +135,11 @@ def compact(tmp_path_factory):
     r = run("build", d / "map.tif", "-o", d / "compact.h5", "--compact", *args)
     assert r.exit_code == 0, r.output
     assert "dense int4, imagery webp" in r.output  # `mapdb info`'s storage line
-    r = run("build", d / "map.tif", "-o", d / "default.h5", *args)
+    r = run("build", d / "map.tif", "-o", d / "f16.h5", "--dense", "float16", *args)
     assert r.exit_code == 0, r.output
     flight = simulate(d / "map.tif", d / "flight", pattern="random", n_frames=3, alt_m=100.0,
                       hfov_deg=60.0, size=(320, 240), tilt_deg=0.5, seed=1)
-    return d / "compact.h5", d / "default.h5", flight
+    return d / "compact.h5", d / "f16.h5", flight
 
 
 def test_a_compact_pack_records_its_encoding_and_is_smaller(compact):

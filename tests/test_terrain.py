@@ -82,7 +82,8 @@ def test_tile_grids_hold_the_terrain(tmp_path, make_geotiff, crs):
                  progress=False)
     with Pack(pack) as p:
         assert p.has_heights and p.manifest["dem"]["grid"] == GRID
-        assert p.manifest["schema_version"] == 3 and p.has_crc  # heights since 2, CRC since 3
+        # heights since 2, CRC since 3, int8 dense features (the default) since 4
+        assert p.manifest["schema_version"] == 4 and p.has_crc and p.dense_dtype == "int8"
         for i in (0, p.n // 2, p.n - 1):
             h = p.heights(i)
             spec = p.spec(i)

@@ -114,13 +114,27 @@ def edit_manifest(path: Path, edit) -> None:
 
 
 def as_schema2(path: Path) -> None:
-    """Turn a pack into what mapdb wrote before per-tile checksums (schema 2)."""
+    """Turn a pack into what mapdb wrote before per-tile checksums (schema 2): no CRC, and
+    float16 dense features (quantized ones are schema 4)."""
+    from mapdb import pack as pk
+
     with h5py.File(path, "r+") as f:
         del f["tiles/crc"]
         f.attrs["schema_version"] = 2
         m = json.loads(f.attrs["manifest"])
         m["schema_version"] = 2
         m["checksums"].pop("tiles/crc", None)
+        if pk.DENSE_SCALE in f:
+            name = pk.COLUMNS["dense"][0]
+            old = f[name]
+            dense = pk.dequantize_dense(old[()], f[pk.DENSE_SCALE][()]).astype("<f2")
+            chunks = (1, *dense.shape[1:])
+            del f[name], f[pk.DENSE_SCALE]
+            f.create_dataset(name, data=dense, maxshape=(None, *dense.shape[1:]), chunks=chunks,
+                             compression="gzip", compression_opts=1, shuffle=True)
+            m["checksums"].pop(pk.DENSE_SCALE, None)
+            m["checksums"][name] = pk.dataset_sha256(f[name])
+            m.pop("encoding", None)
         f.attrs["manifest"] = json.dumps(m)
 
 

@@ -43,9 +43,9 @@ def query(pack, flight, out, *extra):
 # -- the checksums as written ----------------------------------------------------------------
 
 
-def test_a_new_pack_is_schema_3_with_a_crc_per_tile(sc):
-    with Pack(sc["pack"]) as p:
-        assert p.version == pk.SCHEMA_VERSION == 3 and p.has_crc
+def test_a_new_pack_is_schema_4_with_a_crc_per_tile(sc):
+    with Pack(sc["pack"]) as p:  # 4: int8 dense features, the default since #10 §3
+        assert p.version == pk.SCHEMA_VERSION == 4 and p.has_crc
         assert pk.CRC in p.manifest["checksums"]
         stored = p._f[pk.CRC][()]
         assert stored.dtype == np.dtype("<u4") and stored.shape == (p.n,)
