@@ -208,3 +208,28 @@ def test_a_damaged_compact_tile_is_caught_by_its_crc(compact, tmp_path):
             assert tile_crc(**p._rows(0)) == int(p._f[pk.CRC][0])
         problems = verify(bad)
         assert any("tiles: 1 damaged" in s and "1 (" in s for s in problems), problems
+
+
+def test_a_quantized_partial_resumes_and_another_encoding_starts_over(tmp_path, caplog):
+    from test_pack import DENSE, D, S, base_manifest, finish, make_batch
+
+    def writer(dtype):
+        return PackWriter.open(part, base_manifest(), tile_px=S, global_dim=D, dense_shape=DENSE,
+                               fingerprint="f", dense_dtype=dtype)
+
+    part = tmp_path / "r.h5.partial"
+    w = writer("int8")
+    w.append(make_batch(0, 4))
+    w.close()  # interrupted after one batch
+    w = writer("int8")
+    assert w.committed == 4  # resumed
+    w.append(make_batch(8, 3))
+    w.close()
+    with h5py.File(part, "r") as f:
+        assert f[pk.DENSE_SCALE].shape[0] == 7 and f[pk.COLUMNS["dense"][0]].dtype == np.int8
+    w = writer("int4")  # other storage: the partial file is not this build's
+    assert w.committed == 0
+    w.append(make_batch(0, 2))
+    finish(w)
+    with Pack(part) as p:
+        assert p.dense_dtype == "int4" and p.n == 2
