@@ -40,7 +40,7 @@ IMAGE_FORMAT = "jpeg"
 CHROMA = "4:4:4"
 CHROMAS = ("4:4:4", "4:2:0")
 # `--compact`: the smallest combination measured, its SR in benchmarks/size.md
-COMPACT = {"dense_dtype": "int4", "image_format": "webp", "jpeg_quality": 70, "chroma": "4:2:0"}
+COMPACT = {"dense_dtype": "int4", "image_format": "webp", "jpeg_quality": 50, "chroma": "4:2:0"}
 RESERVE_MARGIN = 1 << 20  # bytes beyond a batch's own that must be writable before it is written
 
 

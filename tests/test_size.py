@@ -145,7 +145,7 @@ def compact(tmp_path_factory):
 def test_a_compact_pack_records_its_encoding_and_is_smaller(compact):
     small, default, _ = compact
     with Pack(small) as p, Pack(default) as q:
-        assert p.manifest["encoding"] == {"dense": "int4", "image": "webp", "quality": 70,
+        assert p.manifest["encoding"] == {"dense": "int4", "image": "webp", "quality": 50,
                                           "chroma": "4:2:0"}
         assert p.manifest["build_args"]["compact"] is True and p.version == 4
         assert p._f[pk.COLUMNS["dense"][0]].dtype == np.uint8 and pk.DENSE_SCALE in p._f

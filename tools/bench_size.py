@@ -80,12 +80,13 @@ def main(argv: Optional[list[str]] = None) -> None:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", action="append", required=True, metavar="NAME=WORKDIR")
     ap.add_argument("--method", default="mapdb full (top-k)")
+    ap.add_argument("--benchmark", default="levir-austin")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
     args = ap.parse_args(argv)
     rows = {}
     for spec in args.run:
         name, _, wd = spec.rpartition("=")
-        rows[name] = run_row(Path(wd), args.method)
+        rows[name] = run_row(Path(wd), args.method, args.benchmark)
     print(table(rows))
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1) + "\n")
