@@ -39,8 +39,10 @@ DENSE_DTYPE = "int8"
 IMAGE_FORMAT = "jpeg"
 CHROMA = "4:4:4"
 CHROMAS = ("4:4:4", "4:2:0")
-# `--compact`: the smallest combination measured, its SR in benchmarks/size.md
-COMPACT = {"dense_dtype": "int4", "image_format": "webp", "jpeg_quality": 50, "chroma": "4:2:0"}
+# `--compact`: the smallest combination measured that kept SR on both benchmarks (4.7 MB/km² at
+# 0.5 m/px; benchmarks/size.md). WebP at quality 50-70 is smaller still (3.4-3.8 MB/km²) and as
+# good at 0.5 m/px, but lost 5-11 points of SR on the 5 m/px NAIP benchmark.
+COMPACT = {"dense_dtype": "int4", "image_format": "jpeg", "jpeg_quality": 75, "chroma": "4:2:0"}
 RESERVE_MARGIN = 1 << 20  # bytes beyond a batch's own that must be writable before it is written
 
 

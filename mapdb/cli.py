@@ -257,8 +257,9 @@ def main(verbose: int, quiet: int) -> None:
               show_default=True, help="Multiply DEM values by this to get metres (0.3048 for feet).")
 @click.option("--force", is_flag=True, help="Build even when the plan (printed first) does not "
               "fit the free disk or the available memory.")
-@click.option("--compact", is_flag=True, help="Smallest pack: int4 features and WebP tiles "
-              "(benchmarks/size.md: MB/km² and SR of each encoding); the options below override it.")
+@click.option("--compact", is_flag=True, help="Small pack: int4 features and 4:2:0 JPEG tiles at "
+              "quality 75 (benchmarks/size.md: MB/km² and SR of each encoding); the options below "
+              "override it.")
 @click.option("--dense", "dense_dtype", type=click.Choice(["float16", "int8", "int4"]),
               default=None, help="Dense feature storage (default int8 with a per-cell scale; int4 "
               "halves it again; float16 as packs before schema 4).")

@@ -100,7 +100,8 @@ def test_encoding_options_are_checked_once():
         "dense_dtype": "int8", "image_format": "jpeg", "jpeg_quality": 90, "chroma": "4:4:4"}
     assert resolve_encoding(False, "float16", None, None, None)["dense_dtype"] == "float16"
     c = resolve_encoding(True, None, None, None, None)
-    assert c["dense_dtype"] in ("int8", "int4") and c["image_format"] == "webp"
+    assert c == {"dense_dtype": "int4", "image_format": "jpeg", "jpeg_quality": 75,
+                 "chroma": "4:2:0"}
     assert resolve_encoding(True, "int8", None, 80, None)["dense_dtype"] == "int8"
     assert resolve_encoding(False, None, "webp", None, "4:4:4")["chroma"] == "4:2:0"
     for bad in (("float32", None, None, None), (None, "png", None, None),
@@ -121,9 +122,9 @@ def _write_map(path: Path, rgb: np.ndarray) -> Path:
 
 
 @pytest.fixture(scope="module")
-def compact(tmp_path_factory):
-    """(compact pack, float16 pack (today's before int8), flight.csv) over a crop of the sample
-    map."""
+def packs(tmp_path_factory) -> dict:
+    """Packs of one crop of the sample map: `compact` (--compact), `webp` (--compact with WebP
+    tiles at quality 50), `f16` (float16 features, today's before int8), and `flight` over it."""
     if not SAMPLE.is_file():
         pytest.skip(f"{SAMPLE} missing; run python tools/make_sample_map.py")
     d = tmp_path_factory.mktemp("compact")
@@ -132,37 +133,47 @@ def compact(tmp_path_factory):
         rgb = src.read([1, 2, 3], window=((r0, r0 + MAP_PX), (c0, c0 + MAP_PX))).transpose(1, 2, 0)
     _write_map(d / "map.tif", rgb)
     args = ["--tile-px", "256", "--threads", "1"]
-    r = run("build", d / "map.tif", "-o", d / "compact.h5", "--compact", *args)
-    assert r.exit_code == 0, r.output
-    assert "dense int4, imagery webp" in r.output  # `mapdb info`'s storage line
-    r = run("build", d / "map.tif", "-o", d / "f16.h5", "--dense", "float16", *args)
-    assert r.exit_code == 0, r.output
-    flight = simulate(d / "map.tif", d / "flight", pattern="random", n_frames=3, alt_m=100.0,
-                      hfov_deg=60.0, size=(320, 240), tilt_deg=0.5, seed=1)
-    return d / "compact.h5", d / "f16.h5", flight
+    out = {}
+    for name, opts, line in (
+            ("compact", ["--compact"], "dense int4, imagery jpeg q75 4:2:0"),
+            ("webp", ["--compact", "--image-format", "webp", "--image-quality", "50"],
+             "dense int4, imagery webp q50 4:2:0"),
+            ("f16", ["--dense", "float16"], "dense float16, imagery jpeg q90 4:4:4")):
+        r = run("build", d / "map.tif", "-o", d / f"{name}.h5", *opts, *args)
+        assert r.exit_code == 0, r.output
+        assert line in r.output  # `mapdb info`'s storage line
+        out[name] = d / f"{name}.h5"
+    out["flight"] = simulate(d / "map.tif", d / "flight", pattern="random", n_frames=3,
+                             alt_m=100.0, hfov_deg=60.0, size=(320, 240), tilt_deg=0.5, seed=1)
+    return out
 
 
-def test_a_compact_pack_records_its_encoding_and_is_smaller(compact):
-    small, default, _ = compact
-    with Pack(small) as p, Pack(default) as q:
-        assert p.manifest["encoding"] == {"dense": "int4", "image": "webp", "quality": 50,
+def test_a_compact_pack_records_its_encoding_and_is_smaller(packs):
+    small, webp, default = packs["compact"], packs["webp"], packs["f16"]
+    with Pack(small) as p, Pack(webp) as w, Pack(default) as q:
+        assert p.manifest["encoding"] == {"dense": "int4", "image": "jpeg", "quality": 75,
                                           "chroma": "4:2:0"}
         assert p.manifest["build_args"]["compact"] is True and p.version == 4
         assert p._f[pk.COLUMNS["dense"][0]].dtype == np.uint8 and pk.DENSE_SCALE in p._f
-        assert p.jpeg(0)[:4] == b"RIFF" and p.jpeg(0)[8:12] == b"WEBP"
-        assert p.tile(0).array.shape == (256, 256, 3)  # decoded transparently
-        assert p.dense([0]).shape == q.dense([0]).shape
+        assert p.jpeg(0)[:2] == b"\xff\xd8" and q.jpeg(0)[:2] == b"\xff\xd8"
+        assert w.manifest["encoding"] == {"dense": "int4", "image": "webp", "quality": 50,
+                                          "chroma": "4:2:0"}
+        assert w.jpeg(0)[:4] == b"RIFF" and w.jpeg(0)[8:12] == b"WEBP"
+        for pk_ in (p, w):  # decoded transparently, the same tiles as the float16 pack
+            assert pk_.n == q.n and pk_.tile(0).array.shape == (256, 256, 3)
+            assert np.abs(pk_.tile(3).array.astype(int) - q.tile(3).array).mean() < 8
         assert q.manifest["encoding"]["dense"] == "float16" and q.version == 3
-        assert q.jpeg(0)[:2] == b"\xff\xd8"
         # same tiles, same model: the decoded features agree with the float16 ones
         a, b = p.dense(range(p.n)), q.dense(range(q.n))
+        assert a.shape == b.shape
         cos = (a * b).sum(-1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1),
                                            1e-12)
         assert np.median(cos) > 0.98
-        st_p, st_q = pk.storage(p._f), pk.storage(q._f)
-    assert st_p["dense"] < 0.3 * st_q["dense"] and st_p["imagery"] < 0.6 * st_q["imagery"]
-    assert small.stat().st_size < 0.45 * default.stat().st_size
-    assert verify(small) == []
+        st_p, st_w, st_q = pk.storage(p._f), pk.storage(w._f), pk.storage(q._f)
+    assert st_p["dense"] < 0.3 * st_q["dense"] and st_p["imagery"] < 0.75 * st_q["imagery"]
+    assert st_w["imagery"] < st_p["imagery"]
+    assert small.stat().st_size < 0.5 * default.stat().st_size
+    assert verify(small) == [] and verify(webp) == []
     info = json.loads(run("info", small, "--json").output)
     assert info["encoding"]["dense"] == "int4" and 0 < info["storage"]["dense"] < st_q["dense"]
 
@@ -178,21 +189,22 @@ def _errors(fixes_csv: Path, flight: Path) -> list[float]:
     return out
 
 
-def test_a_compact_pack_localizes_frames(compact, tmp_path):
-    small, _, flight = compact
-    r = run("query", small, flight, "-o", tmp_path / "fixes.csv", "--threads", "1")
+@pytest.mark.parametrize("name", ["compact", "webp"])
+def test_a_compact_pack_localizes_frames(packs, tmp_path, name):
+    r = run("query", packs[name], packs["flight"], "-o", tmp_path / "fixes.csv", "--threads", "1")
     assert r.exit_code == 0, r.output
-    err = _errors(tmp_path / "fixes.csv", flight)
+    err = _errors(tmp_path / "fixes.csv", packs["flight"])
     assert len(err) >= 2 and max(err) < 4.0, err
 
 
-def test_a_damaged_compact_tile_is_caught_by_its_crc(compact, tmp_path):
-    small = compact[0]
+@pytest.mark.parametrize("name", ["compact", "webp"])
+def test_a_damaged_compact_tile_is_caught_by_its_crc(packs, tmp_path, name):
+    small = packs[name]
     for what in ("dense", "scale", "image"):
         bad = tmp_path / f"bad-{what}.h5"
         bad.write_bytes(small.read_bytes())
         with h5py.File(bad, "r+") as f:
-            if what == "image":  # one byte in the middle of tile 1's WebP file
+            if what == "image":  # one byte in the middle of tile 1's image file
                 off, n = int(f[pk.JPEG_OFFSET][1]), int(f[pk.JPEG_LENGTH][1])
                 f[pk.JPEG_BYTES][off + n // 2] ^= 0x10
             else:  # rewritten through HDF5: the chunk reads fine, only the CRC can tell
