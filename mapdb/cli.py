@@ -560,5 +560,110 @@ def demo(workdir, threads):
     run_demo(workdir, threads=threads, echo=click.echo)
 
 
+# ------------------------------------------------------------------------------------ train
+@main.group()
+def train():
+    """Train the SASCM head or fine-tune the fine network on your own imagery (CPU-sized runs)."""
+
+
+_train_common = [
+    click.argument("sources", nargs=-1, required=True),
+    click.option("-o", "--output", required=True, type=click.Path(path_type=Path),
+                 help="Weights file to write (a PATH.run.json record goes beside it)."),
+    click.option("--val", "val_sources", multiple=True,
+                 help="Validation sources (named set or GeoTIFFs of one place), repeatable."),
+    click.option("--steps", type=click.IntRange(min=1), default=None, help="Optimiser steps."),
+    click.option("--minutes", type=click.FloatRange(min=0, min_open=True), default=None,
+                 help="Stop training after this much wall time."),
+    click.option("--seed", type=int, default=0, show_default=True),
+    click.option("--data-root", type=click.Path(path_type=Path), default=None,
+                 help="Folder of the named sets (default: $MAPDB_SHARED_DATA or ../shared/data)."),
+    threads_opt,
+    overwrite_opt,
+]
+
+
+def _train_options(fn):
+    for opt in reversed(_train_common):
+        fn = opt(fn)
+    return fn
+
+
+@train.command("sascm")
+@_train_options
+@click.option("--frames", type=click.IntRange(min=1), default=40, show_default=True,
+              help="Frames per place, date pair and gsd factor (each with a positive and a "
+              "negative tile).")
+@click.option("--batch", type=click.IntRange(min=1), default=4, show_default=True)
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=5e-4, show_default=True)
+@click.option("--epoch-steps", type=click.IntRange(min=1), default=100, show_default=True,
+              help="Validate and log every this many steps.")
+@click.option("--init", type=click.Path(path_type=Path), default=None,
+              help="Start from this head (default: the training-free path, see DESIGN.md).")
+@click.option("--preset", default="xfeat", show_default=True, help="Frozen backbone preset.")
+@click.option("--weights", type=click.Path(path_type=Path), default=None,
+              help="Backbone weights file (DINOv2 presets).")
+@click.option("--cache", type=click.Path(path_type=Path), default=None,
+              help="Keep rendered pairs' features here and reuse them.")
+@clean_errors
+def train_sascm_cmd(sources, output, val_sources, steps, minutes, seed, data_root, threads,
+                    overwrite, frames, batch, lr, epoch_steps, init, preset, weights, cache):
+    """Weakly supervised SASCM head: positive / negative (frame, tile) pairs of two dates.
+
+    SOURCES: named sets ('train', 'val', or a place such as 'levir-test_1') or GeoTIFFs of >= 2
+    co-registered dates of one place.
+
+    \b
+    Examples:
+      mapdb train sascm train --val val -o head.pt --minutes 15
+      mapdb train sascm early.tif late.tif -o head.pt --steps 500
+      mapdb query pack.h5 flight.csv -o fixes.csv --head head.pt
+    """
+    from mapdb.extract import set_threads
+    from mapdb.train import pairs, sascm
+    from mapdb.train.run import train_sascm
+
+    set_threads(threads)
+    tc = sascm.TrainConf(steps=steps or 600, minutes=minutes, batch=batch, lr=lr,
+                         epoch_steps=epoch_steps, seed=seed)
+    rec = train_sascm(sources, output, val_sources, pairs.PairConf(frames=frames), tc,
+                      preset=preset, weights=weights, cache_dir=cache, data_root=data_root,
+                      overwrite=overwrite, init=init, command=sys.argv)
+    click.echo(f"{output}: {rec['steps']} steps in {rec['train_seconds']:.0f} s")
+    for name, v in rec.get("validation", {}).items():
+        click.echo(f"  {name}: " + json.dumps(v))
+
+
+@train.command("fine")
+@_train_options
+@click.option("--pairs", "n_pairs", type=click.IntRange(min=1), default=200, show_default=True,
+              help="Warped training pairs.")
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=1e-5, show_default=True)
+@click.option("--epoch-steps", type=click.IntRange(min=1), default=50, show_default=True)
+@clean_errors
+def train_fine_cmd(sources, output, val_sources, steps, minutes, seed, data_root, threads,
+                   overwrite, n_pairs, lr, epoch_steps):
+    """Fine-tune XFeat (from the official weights) on synthetic warps of SOURCES.
+
+    \b
+    Examples:
+      mapdb train fine train --val val -o fine.pt --steps 200
+      mapdb query pack.h5 flight.csv -o fixes.csv --conf fine_weights=fine.pt
+    """
+    from mapdb.extract import set_threads
+    from mapdb.train import fine
+    from mapdb.train.run import train_fine
+
+    set_threads(threads)
+    tc = fine.FineTrainConf(steps=steps or 200, minutes=minutes, lr=lr, epoch_steps=epoch_steps,
+                            seed=seed)
+    rec = train_fine(sources, output, val_sources, n_pairs=n_pairs, train_conf=tc,
+                     data_root=data_root, overwrite=overwrite, command=sys.argv)
+    click.echo(f"{output}: {rec['steps']} steps in {rec['train_seconds']:.0f} s")
+    if rec["epochs"] and rec["epochs"][-1].get("val"):
+        click.echo(f"  val first: {json.dumps(rec['epochs'][0]['val'])}")
+        click.echo(f"  val last:  {json.dumps(rec['epochs'][-1]['val'])}")
+
+
 if __name__ == "__main__":
     main()

@@ -53,6 +53,8 @@ REGISTRY = {
         WeightSpec("sascm_head", "sascm_head.pt", None, None, None,
                    "no trained head ships yet: the query runs training-free SoftMNN without one; pass a "
                    "head trained for this conf with --head PATH"),
+        WeightSpec("xfeat_finetuned", "xfeat_finetuned.pt", None, None, None,
+                   "make one with `mapdb train fine` and pass it as the query's fine_weights"),
     ]
 }
 

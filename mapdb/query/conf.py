@@ -32,6 +32,8 @@ class QueryConf(Conf):
                                   "training-free SoftMNN")
     matcher: str = option("xfeat", "fine matcher: 'xfeat' (mutual NN), 'lighterglue', or 'sift' "
                           "(the classical baseline)", choices=("xfeat", "lighterglue", "sift"))
+    fine_weights: Optional[Path] = option(None, "fine-tuned XFeat weights (`mapdb train fine`) "
+                                          "for the fine matcher; None = the official XFeat")
     fine: FineConf = option(FineConf(), "mapdb.fine options (keypoints, RANSAC)")
     region_margin: float = option(1.5, "region B side = region A side x margin (+ 2 coarse cells)",
                                   min=1)

@@ -78,6 +78,11 @@ class Matcher:
         self.conf = conf
         self.kind = conf.matcher
         self.model = None if self.kind == "sift" else load_model("xfeat", device=device)
+        if self.model is not None and conf.fine_weights is not None:  # `mapdb train fine`
+            from mapdb import weights as weights_mod
+            from mapdb.models.xfeat import load_state
+
+            load_state(self.model, weights_mod.find("xfeat_finetuned", conf.fine_weights))
         self.glue = load_model("lighterglue", device=device) if self.kind == "lighterglue" else None
 
     def detect(self, image: np.ndarray, region: Optional[Box] = None,
