@@ -140,7 +140,8 @@ def train_sascm(sources: Sequence[str], output: Path, val_sources: Sequence[str]
     val_ds = cached_dataset(val_places, pair_conf, backbone, sha, train_conf.seed + 1,
                             cache_dir) if val_places else None
     data_seconds = round(time.perf_counter() - t0, 1)
-    head = sascm_model.load(init, pretrained=init is not None)
+    head = sascm_model.load(init, pretrained=True) if init else \
+        sascm.identity_init(sascm_model.load(pretrained=False), seed=train_conf.seed)
     rec = base_record("sascm", train_conf.seed, command)
     rec.update(backbone=info, data={"train": describe_places(places),
                                     "val": describe_places(val_places),
