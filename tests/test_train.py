@@ -122,6 +122,15 @@ def test_tile_px_inverts_the_renderer(make_geotiff):
         assert np.abs(img[int(row), int(col)] - rows[:, rc[0], rc[1]]).max() < 40
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny tensors: one thread (OpenMP's spinning on a busy 2-core machine costs 10x)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _synthetic_dataset(n: int, seed: int) -> pairs.Dataset:
     g = torch.Generator().manual_seed(seed)
     frames, tiles, truth = [], [], []
@@ -146,11 +155,11 @@ def test_tiny_training_run_lowers_the_loss():
             return sascm.weak_loss(sascm.filtered(head, fa, fb), y).item()
 
     before = loss_now()
-    log = sascm.train(head, ds, ds, sascm.TrainConf(steps=20, batch=4, lr=5e-3, epoch_steps=10,
+    log = sascm.train(head, ds, ds, sascm.TrainConf(steps=30, batch=4, lr=5e-3, epoch_steps=15,
                                                     val_pairs=4))
     after = loss_now()
     assert after < before - 0.05, (before, after)
-    assert [e["step"] for e in log] == [0, 10, 20]
+    assert [e["step"] for e in log] == [0, 15, 30]
     assert log[-1]["val"]["loss"] < log[0]["val"]["loss"]
 
 

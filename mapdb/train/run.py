@@ -158,7 +158,7 @@ def train_sascm(sources: Sequence[str], output: Path, val_sources: Sequence[str]
         final = {"trained": sascm.evaluate(val_ds, head),
                  "training_free": sascm.evaluate(val_ds, None)}
         groups = sorted({g.split(":")[0] for g in val_ds.group})
-        for g in groups:
+        for g in groups if len(groups) > 1 else []:
             sub = _subset(val_ds, np.array([s.split(":")[0] == g for s in val_ds.group]))
             final[g] = {"trained": sascm.evaluate(sub, head),
                         "training_free": sascm.evaluate(sub, None)}
