@@ -50,9 +50,13 @@ REGISTRY = {
                    "download dinov2_vitb14_pretrain.pth (facebookresearch/dinov2 release) or a "
                    "facebook/dinov2-base model.safetensors and pass --weights PATH or put it in "
                    "$MAPDB_WEIGHTS"),
-        WeightSpec("sascm_head", "sascm_head.pt", None, None, None,
-                   "no trained head ships yet: the query runs training-free SoftMNN without one; pass a "
-                   "head trained for this conf with --head PATH"),
+        # trained by `mapdb train sascm` (model card: mapdb/weights/sascm_head.md); the query
+        # stays training-free unless --head names a file
+        WeightSpec("sascm_head", "sascm_head.pt",
+                   "06727a0a3ff5fa4da35b9f15ef2bb4e43288ca7ce85cabc0d986d532faf83dd5",
+                   "mapdb", "weights/sascm_head.pt",
+                   "reinstall mapdb (it ships weights/sascm_head.pt), or train one with `mapdb "
+                   "train sascm` and pass it with --head PATH"),
         WeightSpec("xfeat_finetuned", "xfeat_finetuned.pt", None, None, None,
                    "make one with `mapdb train fine` and pass it as the query's fine_weights"),
     ]

@@ -244,3 +244,21 @@ def test_query_loads_fine_weights_through_the_registry(tmp_path):
 
     with pytest.raises(WeightsError, match="bad.pt"):
         Matcher(QueryConf.coerce({"fine_weights": tmp_path / "bad.pt"}))
+
+
+def test_shipped_head_loads_checked_and_is_not_the_default(tmp_path, monkeypatch):
+    from mapdb import weights as weights_mod
+    from mapdb.errors import WeightsError
+    from mapdb.query.conf import QueryConf
+
+    path = weights_mod.find("sascm_head")  # package data, sha256-checked
+    assert path.name == "sascm_head.pt" and path.with_suffix(".md").is_file()
+    head = sascm_model.load()
+    assert head.conf == {"channels": (16, 16, 1), "kernel": 3}
+    assert QueryConf().head is None  # the query stays training-free unless told
+    # a damaged copy where the registry looks is refused, naming the file
+    bad = tmp_path / "sascm_head.pt"
+    bad.write_bytes(path.read_bytes()[:-1] + b"x")
+    monkeypatch.setenv("MAPDB_WEIGHTS", str(tmp_path))
+    with pytest.raises(WeightsError, match="sha256"):
+        sascm_model.load()

@@ -3,7 +3,8 @@
 NCNet-style (Rocco et al.): a correct match has supporting matches in its 4D neighbourhood, so
 convolving the SoftMNN-filtered similarity tensor learns to keep those and drop isolated ones.
 The math (4D conv, symmetric application, SoftMNN) lives in `mapdb.coarse`; this file only holds
-the parameters. No trained head ships with mapdb: the default pipeline is training-free.
+the parameters. A trained head ships (`mapdb/weights/sascm_head.pt`, made by `mapdb train sascm`,
+model card beside it), but the default pipeline stays training-free unless a head is passed.
 """
 
 from __future__ import annotations
@@ -75,7 +76,9 @@ def load(weights: Optional[Union[str, Path]] = None, pretrained: bool = True,
     conf = {**default_conf, **conf}
     state = None
     if pretrained:
-        path = weights_registry.find("sascm_head", Path(weights) if weights else None, check=False)
+        # the shipped file is sha256-checked; a user's own head (any conf) is not
+        path = weights_registry.find("sascm_head", Path(weights) if weights else None,
+                                     check=weights is None)
         obj = torch.load(path, map_location="cpu", weights_only=True)
         if isinstance(obj, dict) and "state_dict" in obj:
             conf = {**conf, **obj.get("conf", {})}

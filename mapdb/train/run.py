@@ -58,7 +58,11 @@ class RunLog:
         self.write()
 
     def finish(self, **extra) -> None:
-        self.record.update(extra, wall_seconds=round(time.perf_counter() - self.t0, 1))
+        import resource
+
+        cpu = resource.getrusage(resource.RUSAGE_SELF)
+        self.record.update(extra, wall_seconds=round(time.perf_counter() - self.t0, 1),
+                           process_cpu_seconds=round(cpu.ru_utime + cpu.ru_stime, 1))
         self.write()
 
     def write(self) -> None:
@@ -222,3 +226,28 @@ def train_fine(sources: Sequence[str], output: Path, val_sources: Sequence[str] 
     log.finish(train_seconds=round(time.perf_counter() - t1, 1), steps=entries[-1]["step"],
                output=str(output))
     return log.record
+
+
+def validate_head(head_path: Optional[Path], val_sources: Sequence[str],
+                  pair_conf: Optional[pairs_mod.PairConf] = None, seed: int = 0,
+                  preset: str = "xfeat", cache_dir: Optional[Path] = None,
+                  data_root: Optional[Path] = None) -> dict:
+    """Trained head (`head_path`) vs the training-free path on the validation pairs a
+    `train_sascm` run with the same seed and pair conf used (from `cache_dir` when cached):
+    whole set and per place."""
+    from mapdb import extract
+    from mapdb.models import sascm as sascm_model
+    from mapdb.train import sascm
+
+    places = pairs_mod.resolve_sources(val_sources, data_root)
+    backbone, info = extract.load_backbone(preset)
+    ds = cached_dataset(places, pair_conf or pairs_mod.PairConf(), backbone,
+                        info["weights_sha256"] or "random", seed + 1, cache_dir)
+    head = sascm_model.load(head_path) if head_path else None
+    out = {"all": {"trained": sascm.evaluate(ds, head) if head else None,
+                   "training_free": sascm.evaluate(ds, None)}}
+    for g in sorted({s.split(":")[0] for s in ds.group}):
+        sub = _subset(ds, np.array([s.split(":")[0] == g for s in ds.group]))
+        out[g] = {"trained": sascm.evaluate(sub, head) if head else None,
+                  "training_free": sascm.evaluate(sub, None)}
+    return out

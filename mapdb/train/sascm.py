@@ -104,7 +104,8 @@ def centre_errors(ds: Dataset, idx: np.ndarray, head: Optional[torch.nn.Module])
 def evaluate(ds: Dataset, head: Optional[torch.nn.Module], n: Optional[int] = None,
              seed: int = 0) -> dict:
     """Validation metrics on up to n positives and n negatives of `ds`:
-    success@1 / @2 cells (frame centre found within 1 / 2 cells = 16 / 32 px of the truth),
+    tile_recall_1 (a frame's true tile scores above its negative tiles, among the frames whose
+    negatives are in the sample), success@1 / @2 cells (frame centre found within 1 / 2 cells = 16 / 32 px of the truth),
     median centre error (cells), pair AUC (positives' coarse score above negatives'), and, with
     a head, the weak loss."""
     rng = np.random.default_rng(seed)
@@ -118,7 +119,15 @@ def evaluate(ds: Dataset, head: Optional[torch.nn.Module], n: Optional[int] = No
     auc = float((p["score"][:, None] > q["score"][None]).mean()
                 + 0.5 * (p["score"][:, None] == q["score"][None]).mean()) if len(q["score"]) else \
         float("nan")
+    # per frame: is its true tile scored above every negative tile of the same frame
+    best_neg: dict = {}
+    for i, sc in zip(neg, q["score"]):
+        f = int(ds.pair_frame[i])
+        best_neg[f] = max(best_neg.get(f, -np.inf), sc)
+    wins = [sc > best_neg[int(ds.pair_frame[i])] for i, sc in zip(pos, p["score"])
+            if int(ds.pair_frame[i]) in best_neg]
     out = {"pairs": int(len(pos) + len(neg)),
+           "tile_recall_1": float(np.mean(wins)) if wins else float("nan"),
            "success_1cell": float((p["err"] <= 1.0).mean()),
            "success_2cell": float((p["err"] <= 2.0).mean()),
            "median_err_cells": float(np.median(p["err"])), "auc": auc}
