@@ -93,15 +93,13 @@ def test_pair_sampler_positives_contain_the_centre_negatives_do_not(make_geotiff
         if p.label > 0:
             n_pos += 1
             assert inside and SMALL.edge_px <= min(col, row, 128 - col, 128 - row)
-            # the truth cell maps back (through the renderer's own camera) to the frame centre
-            r, c = p.truth
+            # the truth maps back (through the renderer's own camera) to the frame centre
+            r, c = pairs.px_to_cell(*p.truth_px)
             gx, gy = _pixel_ground(work, p.tile_spec, (c + 0.5) * 16, (r + 0.5) * 16)
             assert np.hypot(gx - p.centre[0], gy - p.centre[1]) < 0.05
-            # and the tile shows the map there: pixel content agrees with the source raster
-            # (frames and tiles of one order come from different dates, so compare with late.tif)
         else:
             assert not inside
-            assert np.isnan(p.truth).all()
+            assert np.isnan(p.truth_px).all()
     assert n_pos == 2 * SMALL.frames
 
 
@@ -172,7 +170,8 @@ def test_cli_train_sascm_records_the_run_and_the_head_loads(make_geotiff, tmp_pa
                                     "--cache", str(tmp_path / "cache")])
     assert res.exit_code == 0, res.output
     rec = json.loads((tmp_path / "head.pt.run.json").read_text())
-    assert rec["command"][:2] != [] and rec["seed"] == 0 and rec["steps"] == 2
+    assert rec["command"] and all(isinstance(a, str) for a in rec["command"])
+    assert rec["seed"] == 0 and rec["steps"] == 2 and rec["git_commit"]
     assert [e["step"] for e in rec["epochs"]] == [0, 2]
     assert all(len(d["sha256"]) == 64 for p in rec["data"]["train"] for d in p["dates"])
     assert set(rec["validation"]["trained"]) >= {"success_1cell", "auc", "loss"}

@@ -251,7 +251,7 @@ class RawPair:
     frame: np.ndarray  # (frame_px, frame_px, 3) uint8
     tile: np.ndarray  # (tile_px, tile_px, 3) uint8
     label: int
-    truth: tuple[float, float]  # (row, col) cell of the frame centre in the tile; NaN if negative
+    truth_px: tuple[float, float]  # (col, row) tile px of the frame centre; NaN if negative
     centre: tuple[float, float]  # frame centre's ground point, working CRS
     tile_spec: TileSpec
     group: str
@@ -331,7 +331,7 @@ def _one_frame(src, stretch, work, area, specs, conf: PairConf, g, ranges, rng, 
         timg = tile_img(k)
         if timg is None:
             return []
-        truth = px_to_cell(*tile_px(work, specs[k], cx, cy)) if label > 0 else (np.nan, np.nan)
+        truth = tile_px(work, specs[k], cx, cy) if label > 0 else (np.nan, np.nan)
         out.append(RawPair(frame, timg, label, truth, (cx, cy), specs[k], group))
     return out
 
@@ -355,6 +355,7 @@ def build_dataset(places: Sequence[Place], conf: PairConf, backbone, seed: int =
     from mapdb import extract
 
     rng = np.random.default_rng(seed)
+    stride = int(getattr(backbone, "dense_stride", 16))  # truth in the backbone's own cells
     frames, tiles, tile_ids, frame_ids = [], [], {}, {}
     pf, pt, lab, tru, grp = [], [], [], [], []
     for place in places:
@@ -371,7 +372,7 @@ def build_dataset(places: Sequence[Place], conf: PairConf, backbone, seed: int =
             pf.append(frame_ids[fkey])
             pt.append(tile_ids[tkey])
             lab.append(p.label)
-            tru.append(p.truth)
+            tru.append(px_to_cell(*p.truth_px, stride))
             grp.append(p.group)
         logger.info("%s: %d pairs", place.name, len(lab) - n0)
     if not lab:
