@@ -99,19 +99,41 @@ def fingerprint(conf: dict) -> str:
     return hashlib.sha256(json.dumps(conf, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
+def build(inputs: Sequence[Path], pack: Path, *, executor: str = "inline",
+          workers: Optional[int] = None, scheduler: Optional[str] = None,
+          scheduler_timeout: float = 10.0, **kwargs) -> Path:
+    """Build `pack` from `inputs` (keyword arguments: `build_pack`'s).
+
+    `executor`: "inline" (this process, a reader thread), "local" (a Dask LocalCluster of
+    `workers` processes) or "dask" (the Dask scheduler at `scheduler`, reached within
+    `scheduler_timeout` s); see mapdb.distributed. The cluster is had before any other work and
+    closed on any exit.
+    """
+    if executor == "inline" and workers is None and scheduler is None:
+        return build_pack(inputs, pack, **kwargs)
+    from mapdb import distributed
+
+    with distributed.session(executor, workers, scheduler, scheduler_timeout) as sess:
+        return build_pack(inputs, pack, session=sess, **kwargs)
+
+
+def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
           gsd: Optional[list[float]] = None, tile_px: int = 512, overlap: float = 0.5,
           min_valid: float = 0.5, bands: Optional[list[int]] = None, preset: str = "xfeat",
           weights: Optional[Path] = None, index: str = "auto", batch_size: int = 8,
           threads: Optional[int] = None, device: str = "cpu", overwrite: bool = False,
           bounds_lonlat: Optional[tuple] = None, jpeg_quality: int = JPEG_QUALITY,
           progress: bool = True, pretrained: bool = True, dem: Optional[Path] = None,
-          dem_scale: float = 1.0) -> Path:
+          dem_scale: float = 1.0, shard: Optional[tuple[int, int]] = None,
+          session=None, chunk_tiles: Optional[int] = None) -> Path:
     """Build `pack` from `inputs`; resumes `pack.partial` when a previous run was interrupted.
 
     `dem`: a terrain model (any CRS and resolution; values x `dem_scale` = metres) whose heights
     each tile stores on a small grid, so the query solves camera poses over relief.
-    Returns the path of the finished pack.
+    `shard` (i, n): build only shard i of n of the candidate grid (`shard_range`); `mapdb merge`
+    joins the n shard packs into the pack of a whole build.
+    `session`: a `distributed.Session` whose Dask workers read and extract the tiles (None:
+    this process); `chunk_tiles` candidates per Dask task. Returns the path of the finished pack.
     """
     from mapdb import extract, geo, tiling
     from mapdb import index as faiss_index
@@ -148,6 +170,10 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
                   "jpeg_quality": jpeg_quality,
                   "dem": None if dem is None else str(dem), "dem_scale": dem_scale}
     dense_cells = tile_px // minfo["dense_stride"]
+    lo, hi = 0, len(specs)
+    if shard is not None:  # in build_args and the manifest, hence in the fingerprint
+        lo, hi = shard_range(len(specs), *shard)
+        build_args["shard"] = [int(shard[0]), int(shard[1])]
     manifest = {
         "mapdb_version": __version__,
         "crs_wkt": wcrs.to_wkt(),
@@ -166,6 +192,9 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
         "area_km2": float(sum(m.valid_area_m2 for m in mosaics) / 1e6),
         "dem": None if terrain_dem is None else _dem_record(terrain_dem),
     }
+    if shard is not None:
+        manifest["shard"] = {"index": int(shard[0]), "count": int(shard[1]),
+                             "candidates": [lo, hi], "total_candidates": len(specs)}
     fp = fingerprint(manifest)  # inputs' sha256 are in the manifest
     logger.debug("build %s\n%s", pack, pformat(build_args))
     logger.info("%d tile candidates over %d level(s) %s m/px in %s", len(specs), len(gsds), gsds,
@@ -178,7 +207,7 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
                                  fingerprint=fp, height_grid=_grid(terrain_dem))
     except OSError as exc:
         raise write_error(exc, part) from None
-    start = writer.last_candidate + 1
+    start = max(writer.last_candidate + 1, lo)
     if writer.committed:
         logger.warning("resuming %s: %d tiles already built", part, writer.committed)
 
@@ -188,11 +217,27 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
         if key not in source_valid_px:
             source_valid_px[key] = mosaics[spec.source].valid_area_m2 / spec.gsd ** 2
 
-    todo = specs[start:]
-    bar = _progress(total=len(specs), initial=start, enabled=progress)
+    todo = specs[start:hi]
+    bar = _progress(total=hi - lo, initial=start - lo, enabled=progress)
     kept_this_run = 0
     t0 = time.perf_counter()
     try:
+        if session is not None:
+            from mapdb import distributed
+
+            job = distributed.Job(
+                mosaics=tuple(mosaics), crs_wkt=wcrs.to_wkt(), gsds=tuple(gsds), tile_px=tile_px,
+                min_valid=min_valid, source_valid_px=source_valid_px, preset=preset,
+                weights=None if weights is None else str(weights), device=device,
+                pretrained=pretrained, threads=threads, jpeg_quality=jpeg_quality,
+                dem=None if dem is None else str(dem), dem_scale=dem_scale,
+                batch_size=batch_size, models=manifest["models"], mapdb_version=__version__)
+            for rows in distributed.run(session, job, todo, chunk_tiles=chunk_tiles,
+                                        on_done=bar.update):
+                writer.append(rows)
+                kept_this_run += len(rows["jpeg"])
+                bar.set_postfix_str(f"{kept_this_run / (time.perf_counter() - t0):.1f} tiles/s")
+            todo = []  # done: the inline loop below sees no tile
         with tiling.TileReader(mosaics, wcrs, gsds, tile_px) as reader:
             def tiles():
                 for spec in todo:
@@ -232,7 +277,7 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     desc = writer.read_global()
     idx = faiss_index.build_index(desc, index)
     update = {"created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-              "counts": {"tiles": n, "candidates": len(specs), "skipped_invalid": len(specs) - n},
+              "counts": {"tiles": n, "candidates": hi - lo, "skipped_invalid": hi - lo - n},
               "index": {"kind": faiss_index.index_kind(idx), "ntotal": int(idx.ntotal)}}
     try:
         writer.finalize(update, faiss_index.serialize(idx), faiss_index.index_kind(idx))
@@ -240,7 +285,7 @@ def build(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
         writer.close()
         raise write_error(exc, part) from None
     os.replace(part, pack)
-    logger.info("wrote %s: %d tiles (%d skipped below %.0f%% valid)", pack, n, len(specs) - n,
+    logger.info("wrote %s: %d tiles (%d skipped below %.0f%% valid)", pack, n, hi - lo - n,
                 100 * min_valid)
     return pack
 
@@ -273,14 +318,29 @@ def _dem_record(dem) -> dict:
             "grid": terrain.GRID}
 
 
+def shard_range(n_candidates: int, i: int, n: int) -> tuple[int, int]:
+    """Candidates [lo, hi) of shard i of n: contiguous blocks of the canonical order (level,
+    source, grid row, grid col), equal in count to within one. Blocks, not every n-th tile, so a
+    shard reads about 1/n of the source (whole rows of tiles share the source's blocks)."""
+    if not (isinstance(i, int) and isinstance(n, int) and n >= 1 and 0 <= i < n):
+        raise InputError(f"--shard must be I/N with 0 <= I < N, got {i}/{n}")
+    return (n_candidates * i) // n, (n_candidates * (i + 1)) // n
+
+
 def _write_batch(writer, model, batch: list[tuple[int, Tile]], crs, device: str, quality: int,
                  dem=None) -> None:
+    writer.append(tile_rows(model, batch, crs, device, quality, dem))
+
+
+def tile_rows(model, batch: list[tuple[int, Tile]], crs, device: str, quality: int,
+              dem=None) -> dict:
+    """The pack rows (a `PackWriter.append` batch) of (candidate ordinal, tile) pairs."""
     from mapdb import extract, geo
 
     tiles = [t for _, t in batch]
     feats = extract.extract_batch(model, np.stack([t.array for t in tiles]), device=device)
     t = [tl.transform for tl in tiles]
-    writer.append({
+    return {
         "transform": np.array([[a.a, a.b, a.c, a.d, a.e, a.f] for a in t], np.float64),
         "bounds": np.array([tl.spec.bounds for tl in tiles], np.float64),
         "lonlat": np.stack([geo.tile_lonlat_polygon(tl.spec, crs) for tl in tiles]).astype(np.float64),
@@ -294,7 +354,7 @@ def _write_batch(writer, model, batch: list[tuple[int, Tile]], crs, device: str,
         "jpeg": [encode_jpeg(tl.array, quality) for tl in tiles],
         "mask": np.stack([tl.mask for tl in tiles]),
         **({} if dem is None else {"height": _heights(dem, crs, tiles)}),
-    })
+    }
 
 
 def _heights(dem, crs, tiles: list[Tile]) -> np.ndarray:

@@ -124,18 +124,32 @@ def main(verbose: int, quiet: int) -> None:
               "camera poses are solved over relief.")
 @click.option("--dem-scale", type=click.FloatRange(min=0, min_open=True), default=1.0,
               show_default=True, help="Multiply DEM values by this to get metres (0.3048 for feet).")
+@click.option("--shard", "shard_text", default=None, metavar="I/N",
+              help="Build only shard I of N (0-based) of the tile grid; join them with `mapdb merge`.")
+@click.option("--executor", type=click.Choice(["inline", "local", "dask"]), default="inline",
+              show_default=True, help="Where tiles are read and extracted: this process, a local "
+              "Dask cluster of --workers processes, or the Dask cluster at --scheduler.")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Worker processes of --executor local (default 2).")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
+              help="Dask scheduler address for --executor dask.")
+@click.option("--scheduler-timeout", type=click.FloatRange(min=0, min_open=True), default=10.0,
+              show_default=True, help="Seconds to wait for the Dask scheduler.")
 @threads_opt
 @device_opt
 @overwrite_opt
 @clean_errors
 def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, weights, index_kind,
-          batch_size, dem, dem_scale, threads, device, overwrite):
+          batch_size, dem, dem_scale, shard_text, executor, workers, scheduler, scheduler_timeout,
+          threads, device, overwrite):
     """Build a pack from GeoTIFF mosaics (or VRTs).
 
     \b
     Examples:
       $ mapdb build ortho.tif -o area.h5
       $ mapdb build a.tif b.tif -o area.h5 --gsd 0.5,1,2 --crs EPSG:32633
+      $ mapdb build region.vrt -o region.h5 --executor dask --scheduler tcp://10.0.0.5:8786
+      $ mapdb build region.vrt -o part0.h5 --shard 0/4     # then: mapdb merge part*.h5 -o region.h5
     """
     from mapdb.build import build as run_build
     from mapdb.pack import format_info, info
@@ -143,8 +157,22 @@ def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, we
     out = run_build(list(inputs), pack, crs=crs, gsd=_floats(gsd), tile_px=tile_px, overlap=overlap,
                     min_valid=min_valid, bands=_ints(bands), preset=preset, weights=weights,
                     index=index_kind, batch_size=batch_size, threads=threads, device=device,
-                    overwrite=overwrite, dem=dem, dem_scale=dem_scale)
+                    overwrite=overwrite, dem=dem, dem_scale=dem_scale, shard=_shard(shard_text),
+                    executor=executor, workers=workers, scheduler=scheduler,
+                    scheduler_timeout=scheduler_timeout)
     click.echo(format_info(info(out)))
+
+
+def _shard(text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise click.BadParameter(f"expected I/N such as 0/4, got {text!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise click.BadParameter(f"expected I/N with 0 <= I < N, got {text!r}")
+    return i, n
 
 
 def _conf_option(text: str | None) -> dict:

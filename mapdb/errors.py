@@ -47,3 +47,7 @@ class FrameError(MapdbError):
     def __init__(self, status, message: str) -> None:
         super().__init__(message)
         self.status = status
+
+
+class ClusterError(MapdbError, ConnectionError):
+    """A Dask scheduler cannot be reached, or its workers cannot build this pack."""
