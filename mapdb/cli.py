@@ -563,6 +563,80 @@ def verify(pack):
     click.echo(f"{pack}: OK")
 
 
+@main.command("merge")
+@click.argument("shards", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out", required=True, type=click.Path(path_type=Path),
+              help="Pack file to write (.h5).")
+@overwrite_opt
+@clean_errors(interrupted="nothing was written; run the same command again")
+def merge_cmd(shards, out, overwrite):
+    """Join the shard packs of one build (`mapdb build --shard I/N`) into one pack.
+
+    \b
+    Examples:
+      $ mapdb merge part0.h5 part1.h5 part2.h5 part3.h5 -o region.h5
+    """
+    from mapdb.pack import format_info, info
+    from mapdb.packops import merge
+
+    click.echo(format_info(info(merge(list(shards), out, overwrite=overwrite))))
+
+
+def _bbox(text: str | None):
+    if text is None:
+        return None
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != 4:
+        raise click.BadParameter(f"expected W,S,E,N in degrees, got {text!r}")
+    return vals
+
+
+@main.command("subset")
+@click.argument("pack", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out", required=True, type=click.Path(path_type=Path),
+              help="Mission pack to write (.h5).")
+@click.option("--bbox", "bbox_text", default=None, metavar="W,S,E,N",
+              help="Area as lon/lat degrees (WGS84).")
+@click.option("--geojson", type=click.Path(path_type=Path), default=None,
+              help="Area as GeoJSON (Multi)Polygons in lon/lat.")
+@click.option("--corridor", type=click.Path(path_type=Path), default=None,
+              help="A GPX track (or route): keep the tiles within --width-m / 2 of it.")
+@click.option("--width-m", type=click.FloatRange(min=0, min_open=True), default=500.0,
+              show_default=True, help="Corridor width (total, metres).")
+@click.option("--levels", "levels_text", default=None,
+              help="Keep only these levels (m/px), e.g. 0.5,1.")
+@overwrite_opt
+@clean_errors(interrupted="nothing was written; run the same command again")
+def subset_cmd(pack, out, bbox_text, geojson, corridor, width_m, levels_text, overwrite):
+    """Cut a pack to a mission area, for the drone's storage (index rebuilt).
+
+    A tile is kept when its footprint meets the area (or lies within half the corridor width of
+    the track).
+
+    \b
+    Examples:
+      $ mapdb subset region.h5 -o mission.h5 --bbox -97.75,30.25,-97.70,30.30
+      $ mapdb subset region.h5 -o mission.h5 --corridor plan.gpx --width-m 500 --levels 0.5
+    """
+    from mapdb import packops
+    from mapdb.pack import format_info, info
+
+    given = [x for x in (bbox_text, geojson, corridor) if x is not None]
+    if len(given) != 1:
+        raise click.UsageError("give exactly one of --bbox, --geojson, --corridor")
+    if bbox_text is not None:
+        area = packops.bbox_area(*_bbox(bbox_text))
+    elif geojson is not None:
+        area = packops.geojson_area(geojson)
+    else:
+        area = packops.corridor_area(corridor, width_m)
+    out = packops.subset(pack, out, area, levels=_floats(levels_text), overwrite=overwrite)
+    click.echo(format_info(info(out)))
+
+
 @main.command()
 @clean_errors
 def weights():

@@ -56,7 +56,7 @@ def cluster():
     """A LocalCluster of 2 worker processes (1 thread each), shared by the tests here."""
     from dask.distributed import LocalCluster
 
-    c = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+    c = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
                      silence_logs=logging.WARNING)
     yield c
     c.close()
