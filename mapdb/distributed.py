@@ -154,6 +154,8 @@ class Session:
 def connect(executor: str, workers: Optional[int], scheduler: Optional[str],
             timeout: float) -> Session:
     """A Session for `executor`; one InputError / ClusterError line when it cannot be had."""
+    if executor == "inline":
+        raise InputError("--workers and --scheduler go with --executor local / dask")
     if executor not in ("local", "dask"):
         raise InputError(f"--executor must be inline, local or dask, got {executor!r}")
     if executor == "local" and scheduler is not None:

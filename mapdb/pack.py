@@ -720,6 +720,23 @@ def _verify_index(p: Pack, check_recall: bool) -> list[str]:
     return out
 
 
+# Resident memory of a query process before the pack's share (Python, torch, OpenCV, faiss, the
+# XFeat backbone, matching buffers of one 640x480 frame): peak RSS of `tools/query_rss.py` on a
+# 33-tile pack (504 MB, its pack share < 1 MB), 2-core VM, 1 thread (benchmarks/distributed.md).
+QUERY_BASE_BYTES = 510 * 10**6
+QUERY_TILE_OVERHEAD = 2  # numpy copies of the per-tile columns a query derives (gsd, centres)
+
+
+def query_memory(n: int, global_dim: int, index_bytes: int) -> dict:
+    """Estimated resident memory of a process that opened a pack of `n` tiles for a query:
+    the base runtime, the deserialized index, the global descriptors (read whole by the
+    re-ranking) and the per-tile columns the retrieval reads whole (bounds, levels)."""
+    columns = n * (global_dim * 4 + 4 * 8 + 2) + QUERY_TILE_OVERHEAD * n * 8 * 3
+    pack_part = int(index_bytes) + columns
+    return {"bytes": QUERY_BASE_BYTES + pack_part, "pack_bytes": pack_part,
+            "base_bytes": QUERY_BASE_BYTES}
+
+
 def info(path: Path) -> dict:
     """A summary of a pack as a JSON-friendly dict."""
     with Pack(path) as p:
@@ -747,6 +764,8 @@ def info(path: Path) -> dict:
             "schema_version": m.get("schema_version"),
             "jpeg_quality": m.get("jpeg_quality"),
             "inputs": [i.get("path") for i in m.get("inputs", [])],
+            "query_memory": query_memory(p.n, int(p._f[COLUMNS["global"][0]].shape[1]),
+                                         int(p._f[INDEX].shape[0])),
         }
 
 
@@ -783,6 +802,11 @@ def format_info(d: dict) -> str:
         f"  size {_human_bytes(d['bytes'])}{per_km2}; index {idx.get('kind')} "
         f"({idx.get('ntotal')} vectors)",
     ]
+    if d.get("query_memory"):
+        q = d["query_memory"]
+        lines.append(f"  on the drone: file {_human_bytes(d['bytes'])}, about "
+                     f"{_human_bytes(q['bytes'])} resident when opened for a query "
+                     f"({_human_bytes(q['pack_bytes'])} of it this pack's)")
     for role, m in (d.get("models") or {}).items():
         if isinstance(m, dict):
             lines.append(_model_line(role, m))

@@ -87,14 +87,9 @@ def assert_same_pack(a: Path, b: Path, atol: float = 2e-3) -> None:
 @pytest.mark.cluster
 def test_dask_build_equals_inline_build_and_survives_a_killed_worker(mosaic, reference, cluster,
                                                                      tmp_path, caplog):
-    """Two builds on the shared cluster: a plain one, and one whose first finished chunk
-    triggers SIGKILL of the worker that produced it (its queued and running tasks are redone by
-    the other worker and the nanny's replacement)."""
-    out = build([mosaic], tmp_path / "dask.h5", executor="dask", scheduler=cluster.scheduler_address,
-                chunk_tiles=6, **ARGS)
-    assert verify(out) == []
-    assert_same_pack(reference, out)
-
+    """A build on the shared cluster whose first finished chunk triggers SIGKILL of the worker
+    that produced it (its queued and running tasks are redone by the other worker and the
+    nanny's replacement): the pack still equals the inline build."""
     killed: list[int] = []
 
     class KillFirstWorker(logging.Handler):
@@ -119,6 +114,49 @@ def test_dask_build_equals_inline_build_and_survives_a_killed_worker(mosaic, ref
         os.kill(killed[0], 0)  # that worker process is gone
     assert verify(out2) == []
     assert_same_pack(reference, out2)
+
+
+CLIENT_KILLER = """
+import os, signal, sys
+from pathlib import Path
+import mapdb.pack as pk
+from mapdb.build import build
+
+src, out, address = sys.argv[1], sys.argv[2], sys.argv[3]
+orig, calls = pk.PackWriter.append, [0]
+
+def killing(self, batch):
+    orig(self, batch)
+    calls[0] += 1
+    if calls[0] == 3:  # three batches committed
+        os.kill(os.getpid(), signal.SIGKILL)
+
+pk.PackWriter.append = killing
+build([Path(src)], Path(out), executor="dask", scheduler=address, chunk_tiles=4, tile_px=128,
+      batch_size=2, threads=1, progress=False)
+"""
+
+
+@pytest.mark.cluster
+def test_killed_client_resumes_on_the_cluster(mosaic, reference, cluster, tmp_path, caplog):
+    import subprocess
+    import sys
+
+    from mapdb.build import partial_path
+
+    out = tmp_path / "killed.h5"
+    proc = subprocess.run([sys.executable, "-c", CLIENT_KILLER, str(mosaic), str(out),
+                           cluster.scheduler_address], capture_output=True, text=True,
+                          timeout=240, check=False)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    with h5py.File(partial_path(out), "r") as f:
+        committed = int(f.attrs["committed"])  # 3 batches of <= 2 tiles (chunks end batches)
+    assert 3 <= committed <= 6
+    with caplog.at_level(logging.WARNING, logger="mapdb"):
+        build([mosaic], out, executor="dask", scheduler=cluster.scheduler_address, **ARGS)
+    assert any(f"{committed} tiles already built" in r.getMessage() for r in caplog.records)
+    assert verify(out) == []
+    assert_same_pack(reference, out)
 
 
 @pytest.mark.cluster

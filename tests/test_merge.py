@@ -44,6 +44,8 @@ def built(mosaic, tmp_path_factory) -> dict:
     return {"whole": build([mosaic], d / "whole.h5", **ARGS),
             "s0": build([mosaic], d / "s0.h5", shard=(0, 2), **ARGS),
             "s1": build([mosaic], d / "s1.h5", shard=(1, 2), **ARGS),
+            "t0": build([mosaic], d / "t0.h5", shard=(0, 3), **ARGS),
+            "t2": build([mosaic], d / "t2.h5", shard=(2, 3), **ARGS),
             "dir": d}
 
 
@@ -108,8 +110,7 @@ def test_merge_refusals(built, mosaic, tmp_path):
     other = build([mosaic], tmp_path / "o1.h5", shard=(1, 2), **{**ARGS, "gsd": [0.5]})
     line = one_error_line(cli_run("-q", "merge", s0, other, "-o", tmp_path / "a.h5"))
     assert "not shards of one build" in line and "levels" in line
-    three = build([mosaic], tmp_path / "t0.h5", shard=(0, 3), **ARGS)
-    line = one_error_line(cli_run("-q", "merge", three, s1, "-o", tmp_path / "a.h5"))
+    line = one_error_line(cli_run("-q", "merge", built["t0"], s1, "-o", tmp_path / "a.h5"))
     assert "shard count" in line
     # a shard damaged after it was written: its checksum no longer matches
     bad = tmp_path / "bad.h5"
@@ -121,10 +122,8 @@ def test_merge_refusals(built, mosaic, tmp_path):
     assert not (tmp_path / "a.h5").exists() and not (tmp_path / "a.h5.partial").exists()
 
 
-def test_merge_refuses_a_missing_shard(built, mosaic, tmp_path):
-    t0 = build([mosaic], tmp_path / "t0.h5", shard=(0, 3), **ARGS)
-    t2 = build([mosaic], tmp_path / "t2.h5", shard=(2, 3), **ARGS)
-    line = one_error_line(cli_run("-q", "merge", t0, t2, "-o", tmp_path / "a.h5"))
+def test_merge_refuses_a_missing_shard(built, tmp_path):
+    line = one_error_line(cli_run("-q", "merge", built["t0"], built["t2"], "-o", tmp_path / "a.h5"))
     assert "shard(s) 1/3 missing" in line
     one = tmp_path / "one.h5"
     line = one_error_line(cli_run("-q", "merge", built["s1"], "-o", one))
@@ -231,3 +230,22 @@ def test_tiles_meeting_geometry():
                                   [False, False, False, True, True])
     np.testing.assert_array_equal(tiles_meeting(b, line=line, half_width=10.0),
                                   [True, True, False, True, True])
+
+
+def test_manifests_follow_the_schema_and_info_reports_query_memory(built, tmp_path):
+    jsonschema = pytest.importorskip("jsonschema")
+    schema = json.loads((Path(__file__).resolve().parents[1] / "schemas"
+                         / "manifest.schema.json").read_text())
+    merged = tmp_path / "all.h5"
+    assert cli_run("-q", "merge", built["s0"], built["s1"], "-o", merged).exit_code == 0
+    for p in (built["s0"], merged):
+        with Pack(p) as pk:
+            jsonschema.validate(pk.manifest, schema)
+    r = cli_run("info", merged, "--json")
+    q = json.loads(r.output)["query_memory"]
+    with Pack(merged) as pk:
+        index_bytes = pk._f["index/faiss"].shape[0]
+        # the pack's share: at least its index and global descriptors
+        assert q["pack_bytes"] >= index_bytes + pk.n * 128 * 4
+    assert q["bytes"] == q["base_bytes"] + q["pack_bytes"]
+    assert "resident when opened for a query" in cli_run("info", merged).output
