@@ -720,21 +720,30 @@ def _verify_index(p: Pack, check_recall: bool) -> list[str]:
     return out
 
 
-# Resident memory of a query process before the pack's share (Python, torch, OpenCV, faiss, the
-# XFeat backbone, matching buffers of one 640x480 frame): peak RSS of `tools/query_rss.py` on a
-# 33-tile pack (504 MB, its pack share < 1 MB), 2-core VM, 1 thread (benchmarks/distributed.md).
+# Resident memory of a query process before the pack's share (Python, torch, OpenCV, faiss,
+# XFeat, one 640x480 frame's matching), measured with tools/query_rss.py (benchmarks/
+# distributed.md): 504 MB peak for a frame fixed at its first hypothesis, 863 MB for one that
+# failed every yaw hypothesis (the most work one frame does); 2-core VM, 1 thread.
 QUERY_BASE_BYTES = 510 * 10**6
-QUERY_TILE_OVERHEAD = 2  # numpy copies of the per-tile columns a query derives (gsd, centres)
+QUERY_WORST_BASE_BYTES = 870 * 10**6
+QUERY_TILE_CACHE = 64  # query conf tile_cache / dense_cache defaults (mapdb/query/conf.py)
+QUERY_DENSE_CACHE = 1024
+QUERY_TILE_ENTRY_PER_PX = 2.33e6 / 512**2  # a cached tile: decoded RGB + fine keypoints
 
 
-def query_memory(n: int, global_dim: int, index_bytes: int) -> dict:
-    """Estimated resident memory of a process that opened a pack of `n` tiles for a query:
-    the base runtime, the deserialized index, the global descriptors (read whole by the
-    re-ranking) and the per-tile columns the retrieval reads whole (bounds, levels)."""
-    columns = n * (global_dim * 4 + 4 * 8 + 2) + QUERY_TILE_OVERHEAD * n * 8 * 3
-    pack_part = int(index_bytes) + columns
+def query_memory(n: int, global_dim: int, index_bytes: int, tile_px: int = 512,
+                 dense_row_bytes: int = 0) -> dict:
+    """Estimated resident memory of a process that opened a pack of `n` tiles for a query.
+
+    bytes: the base runtime plus the pack's share (the deserialized index, the global
+    descriptors and the per-tile columns the retrieval reads whole). max_bytes: the worst
+    frame's working memory plus the query's tile caches full (at most `n` tiles)."""
+    pack_part = int(index_bytes) + n * (global_dim * 4 + 4 * 8 + 2 + 3 * 8)
+    caches = (min(n, QUERY_DENSE_CACHE) * int(dense_row_bytes)
+              + int(min(n, QUERY_TILE_CACHE) * QUERY_TILE_ENTRY_PER_PX * tile_px ** 2))
     return {"bytes": QUERY_BASE_BYTES + pack_part, "pack_bytes": pack_part,
-            "base_bytes": QUERY_BASE_BYTES}
+            "base_bytes": QUERY_BASE_BYTES,
+            "max_bytes": QUERY_WORST_BASE_BYTES + pack_part + caches, "cache_bytes": caches}
 
 
 def info(path: Path) -> dict:
@@ -764,8 +773,9 @@ def info(path: Path) -> dict:
             "schema_version": m.get("schema_version"),
             "jpeg_quality": m.get("jpeg_quality"),
             "inputs": [i.get("path") for i in m.get("inputs", [])],
-            "query_memory": query_memory(p.n, int(p._f[COLUMNS["global"][0]].shape[1]),
-                                         int(p._f[INDEX].shape[0])),
+            "query_memory": query_memory(
+                p.n, int(p._f[COLUMNS["global"][0]].shape[1]), int(p._f[INDEX].shape[0]),
+                p.tile_px, int(np.prod(p._f[COLUMNS["dense"][0]].shape[1:])) * 2),
         }
 
 
@@ -804,8 +814,9 @@ def format_info(d: dict) -> str:
     ]
     if d.get("query_memory"):
         q = d["query_memory"]
-        lines.append(f"  on the drone: file {_human_bytes(d['bytes'])}, about "
-                     f"{_human_bytes(q['bytes'])} resident when opened for a query "
+        lines.append(f"  on the drone: file {_human_bytes(d['bytes'])}; about "
+                     f"{_human_bytes(q['bytes'])} resident when opened for a query, up to "
+                     f"{_human_bytes(q['max_bytes'])} with full tile caches and hard frames "
                      f"({_human_bytes(q['pack_bytes'])} of it this pack's)")
     for role, m in (d.get("models") or {}).items():
         if isinstance(m, dict):

@@ -247,5 +247,5 @@ def test_manifests_follow_the_schema_and_info_reports_query_memory(built, tmp_pa
         index_bytes = pk._f["index/faiss"].shape[0]
         # the pack's share: at least its index and global descriptors
         assert q["pack_bytes"] >= index_bytes + pk.n * 128 * 4
-    assert q["bytes"] == q["base_bytes"] + q["pack_bytes"]
+    assert q["bytes"] == q["base_bytes"] + q["pack_bytes"] < q["max_bytes"]
     assert "resident when opened for a query" in cli_run("info", merged).output

@@ -229,7 +229,7 @@ def run(mosaic: Path, workdir: Path, workers: int, args: list[str]) -> dict:
             "candidates": i["counts"]["candidates"], "pack_mb": round(size / 1e6, 1),
             "workers": workers, "args": args, "cores": os.cpu_count(),
             "machine": platform.processor() or platform.machine(),
-            "load_before": os.getloadavg(), "runs": runs,
+            "load_at_end": os.getloadavg(), "runs": runs,
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
 
 

@@ -40,8 +40,10 @@ def measure(pack: Path, flight: Path, threads: int = 1) -> dict:
     est = info(pack)["query_memory"]
     return {"pack": str(pack), "tiles": info(pack)["tiles"], "measured_peak_mb":
             round(got["peak_bytes"] / 1e6, 1), "estimate_mb": round(est["bytes"] / 1e6, 1),
+            "estimate_max_mb": round(est["max_bytes"] / 1e6, 1),
             "estimate_pack_part_mb": round(est["pack_bytes"] / 1e6, 1),
-            "ratio": round(got["peak_bytes"] / est["bytes"], 3), "status": got["status"]}
+            "ratio": round(got["peak_bytes"] / est["bytes"], 3),
+            "within_max": got["peak_bytes"] <= est["max_bytes"], "status": got["status"]}
 
 
 def main() -> None:
