@@ -59,6 +59,12 @@ def _layout(f: h5py.File, names: Sequence[str]) -> dict:
     return {x: (f[x].dtype.str, f[x].shape[1:]) for x in names}
 
 
+def _layout_text(a: dict, b: dict, name: str) -> str:
+    def one(d):
+        return f"{d[name][0]} {d[name][1]}" if name in d else "absent"
+    return f"{one(a)} vs {one(b)}"
+
+
 def _block_rows(ds: h5py.Dataset) -> int:
     row = max(1, int(np.prod(ds.shape[1:], dtype=np.int64)) * ds.dtype.itemsize)
     return max(1, BLOCK_BYTES // row)
@@ -99,6 +105,14 @@ def write_rows(paths: Sequence[Path], src: np.ndarray, row: np.ndarray, out: Pat
     g = None
     try:
         names = row_datasets(files[0], files[0][P.JPEG_LENGTH].shape[0], paths[0])
+        layout = _layout(files[0], names)
+        for path, f in zip(paths[1:], files[1:]):
+            other = _layout(f, row_datasets(f, f[P.JPEG_LENGTH].shape[0], path))
+            if other != layout:
+                diff = sorted(set(other.items()) ^ set(layout.items()))
+                raise PackError(f"{path} and {paths[0]} hold different per-tile datasets "
+                                f"(/{diff[0][0]}: {_layout_text(layout, other, diff[0][0])}); "
+                                f"merge only packs of one build and one schema")
         src_hash = {(s, x): hashlib.sha256() for s in range(len(files)) for x in
                     names + [P.JPEG_BYTES]} if check_sources else {}
         out_hash = {x: hashlib.sha256() for x in names + [P.JPEG_BYTES]}

@@ -112,6 +112,14 @@ def test_merge_refusals(built, mosaic, tmp_path):
     assert "not shards of one build" in line and "levels" in line
     line = one_error_line(cli_run("-q", "merge", built["t0"], s1, "-o", tmp_path / "a.h5"))
     assert "shard count" in line
+    # a shard with a per-tile dataset the other lacks (another schema)
+    extra = tmp_path / "extra.h5"
+    shutil.copy(s1, extra)
+    with Pack(extra) as pk:
+        n1 = pk.n
+    add_column(extra, "tiles/extra", np.zeros(n1, np.uint32))
+    line = one_error_line(cli_run("-q", "merge", s0, extra, "-o", tmp_path / "a.h5"))
+    assert "hold different per-tile datasets" in line and "/tiles/extra" in line
     # a shard damaged after it was written: its checksum no longer matches
     bad = tmp_path / "bad.h5"
     shutil.copy(s1, bad)
