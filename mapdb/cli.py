@@ -257,18 +257,32 @@ def main(verbose: int, quiet: int) -> None:
               show_default=True, help="Multiply DEM values by this to get metres (0.3048 for feet).")
 @click.option("--force", is_flag=True, help="Build even when the plan (printed first) does not "
               "fit the free disk or the available memory.")
+@click.option("--shard", "shard_text", default=None, metavar="I/N",
+              help="Build only shard I of N (0-based) of the tile grid; join them with `mapdb merge`.")
+@click.option("--executor", type=click.Choice(["inline", "local", "dask"]), default="inline",
+              show_default=True, help="Where tiles are read and extracted: this process, a local "
+              "Dask cluster of --workers processes, or the Dask cluster at --scheduler.")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Worker processes of --executor local (default 2).")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
+              help="Dask scheduler address for --executor dask.")
+@click.option("--scheduler-timeout", type=click.FloatRange(min=0, min_open=True), default=10.0,
+              show_default=True, help="Seconds to wait for the Dask scheduler.")
 @threads_opt
 @device_opt
 @overwrite_opt
 @clean_errors(interrupted=RESUME_HINT)
 def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, weights, index_kind,
-          batch_size, dem, dem_scale, force, threads, device, overwrite):
+          batch_size, dem, dem_scale, force, shard_text, executor, workers, scheduler,
+          scheduler_timeout, threads, device, overwrite):
     """Build a pack from GeoTIFF mosaics (or VRTs).
 
     \b
     Examples:
       $ mapdb build ortho.tif -o area.h5
       $ mapdb build a.tif b.tif -o area.h5 --gsd 0.5,1,2 --crs EPSG:32633
+      $ mapdb build region.vrt -o region.h5 --executor dask --scheduler tcp://10.0.0.5:8786
+      $ mapdb build region.vrt -o part0.h5 --shard 0/4     # then: mapdb merge part*.h5 -o region.h5
     """
     from mapdb.build import build as run_build
     from mapdb.pack import format_info, info
@@ -276,7 +290,9 @@ def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, we
     out = run_build(list(inputs), pack, crs=crs, gsd=gsd, tile_px=tile_px, overlap=overlap,
                     min_valid=min_valid, bands=bands, preset=preset, weights=weights,
                     index=index_kind, batch_size=batch_size, threads=threads, device=device,
-                    overwrite=overwrite, dem=dem, dem_scale=dem_scale, force=force)
+                    overwrite=overwrite, dem=dem, dem_scale=dem_scale, force=force,
+                    shard=_shard(shard_text), executor=executor, workers=workers,
+                    scheduler=scheduler, scheduler_timeout=scheduler_timeout)
     click.echo(format_info(info(out)))
 
 
@@ -289,6 +305,18 @@ def _conf_file(text: str | None, outputs: dict) -> None:
             check_not_inputs(outputs, [Path(text)])
         except MapdbError as exc:
             raise click.ClickException(str(exc)) from None
+
+
+def _shard(text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise click.BadParameter(f"expected I/N such as 0/4, got {text!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise click.BadParameter(f"expected I/N with 0 <= I < N, got {text!r}")
+    return i, n
 
 
 def _conf_option(text: str | None) -> dict:
@@ -695,6 +723,80 @@ def verify(pack):
             click.echo(f"FAIL {p}", err=True)
         raise DamagedPackError(f"{pack}: {len(problems)} problem(s); rebuild the pack")
     click.echo(f"{pack}: OK")
+
+
+@main.command("merge")
+@click.argument("shards", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out", required=True, type=click.Path(path_type=Path),
+              help="Pack file to write (.h5).")
+@overwrite_opt
+@clean_errors(interrupted="nothing was written; run the same command again")
+def merge_cmd(shards, out, overwrite):
+    """Join the shard packs of one build (`mapdb build --shard I/N`) into one pack.
+
+    \b
+    Examples:
+      $ mapdb merge part0.h5 part1.h5 part2.h5 part3.h5 -o region.h5
+    """
+    from mapdb.pack import format_info, info
+    from mapdb.packops import merge
+
+    click.echo(format_info(info(merge(list(shards), out, overwrite=overwrite))))
+
+
+def _bbox(text: str | None):
+    if text is None:
+        return None
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != 4:
+        raise click.BadParameter(f"expected W,S,E,N in degrees, got {text!r}")
+    return vals
+
+
+@main.command("subset")
+@click.argument("pack", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out", required=True, type=click.Path(path_type=Path),
+              help="Mission pack to write (.h5).")
+@click.option("--bbox", "bbox_text", default=None, metavar="W,S,E,N",
+              help="Area as lon/lat degrees (WGS84).")
+@click.option("--geojson", type=click.Path(path_type=Path), default=None,
+              help="Area as GeoJSON (Multi)Polygons in lon/lat.")
+@click.option("--corridor", type=click.Path(path_type=Path), default=None,
+              help="A GPX track (or route): keep the tiles within --width-m / 2 of it.")
+@click.option("--width-m", type=click.FloatRange(min=0, min_open=True), default=500.0,
+              show_default=True, help="Corridor width (total, metres).")
+@click.option("--levels", "levels_text", default=None,
+              help="Keep only these levels (m/px), e.g. 0.5,1.")
+@overwrite_opt
+@clean_errors(interrupted="nothing was written; run the same command again")
+def subset_cmd(pack, out, bbox_text, geojson, corridor, width_m, levels_text, overwrite):
+    """Cut a pack to a mission area, for the drone's storage (index rebuilt).
+
+    A tile is kept when its footprint meets the area (or lies within half the corridor width of
+    the track).
+
+    \b
+    Examples:
+      $ mapdb subset region.h5 -o mission.h5 --bbox -97.75,30.25,-97.70,30.30
+      $ mapdb subset region.h5 -o mission.h5 --corridor plan.gpx --width-m 500 --levels 0.5
+    """
+    from mapdb import packops
+    from mapdb.pack import format_info, info
+
+    given = [x for x in (bbox_text, geojson, corridor) if x is not None]
+    if len(given) != 1:
+        raise click.UsageError("give exactly one of --bbox, --geojson, --corridor")
+    if bbox_text is not None:
+        area = packops.bbox_area(*_bbox(bbox_text))
+    elif geojson is not None:
+        area = packops.geojson_area(geojson)
+    else:
+        area = packops.corridor_area(corridor, width_m)
+    out = packops.subset(pack, out, area, levels=_floats(levels_text), overwrite=overwrite)
+    click.echo(format_info(info(out)))
 
 
 @main.command()
