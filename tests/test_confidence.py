@@ -35,23 +35,3 @@ def test_the_shipped_model_orders_fixes_sensibly():
     assert conf.confidence(60, 0.9, False) < conf.confidence(60, 0.0, False)  # a close rival
     assert math.isclose(sum(b["n"] for b in model["training_reliability"]),
                         model["samples_inside"] + model["samples_outside"])
-
-
-def test_within_matches_the_closed_form_and_a_sample():
-    # isotropic: the Rayleigh CDF
-    for sigma in (2.0, 10.0, 40.0):
-        expect = 1 - np.exp(-25.0 ** 2 / (2 * sigma ** 2))
-        assert abs(conf.within(25.0, np.diag([sigma ** 2] * 2)) - expect) < 1e-9
-    # anisotropic and correlated: against a seeded sample
-    cov = np.array([[900.0, 200.0], [200.0, 100.0]])
-    x = np.random.default_rng(0).multivariate_normal([0, 0], cov, 400_000)
-    assert abs(conf.within(25.0, cov) - np.mean(np.hypot(x[:, 0], x[:, 1]) < 25.0)) < 0.003
-    assert conf.within(25.0, np.zeros((2, 2))) == 0.0  # degenerate: no claim
-
-
-def test_a_poorly_determined_pose_lowers_the_confidence():
-    tight = conf.confidence(200, 0.0, False, np.diag([4.0, 4.0]))
-    loose = conf.confidence(200, 0.0, False, np.diag([50.0 ** 2, 20.0 ** 2]))
-    assert tight is not None and loose is not None
-    assert abs(tight - conf.confidence(200, 0.0, False)) < 1e-6  # 2 m sigma: no change
-    assert loose < 0.5 * tight

@@ -204,20 +204,16 @@ class Localizer:
                        tile=-1 if top is None else top.tile, message=d.message)
         self.last_decision = d  # what decided this frame (calibration tools read it)
         fix = self._fix(shot, d.best, timer)
-        fix.confidence = self._confidence(d, fix)
+        fix.confidence = self._confidence(d)
         self.flight.gate(frame, fix, pred, self.policy)
         return fix
 
     @staticmethod
-    def _confidence(d, fix: Fix) -> Optional[float]:
+    def _confidence(d) -> Optional[float]:
         from mapdb.query.confidence import confidence
 
         ratio = d.rival.evidence / max(d.best.evidence, 1e-9) if d.rival is not None else 0.0
-        cov = None
-        if fix.sigma_e_m is not None and fix.sigma_n_m is not None:
-            c = fix.cov_en_m2 or 0.0
-            cov = np.array([[fix.sigma_e_m ** 2, c], [c, fix.sigma_n_m ** 2]])
-        p = confidence(d.best.inliers, ratio, d.best.factor > 1, cov)
+        p = confidence(d.best.inliers, ratio, d.best.factor > 1)
         return None if p is None else round(p, 4)
 
     def _search(self, shot: Shot, plans: list[ScalePlan], decoded: float, timer: Timer,
