@@ -370,7 +370,7 @@ def test_pack_tiles_are_placed_right(make_geotiff, tmp_path, kind):
 # end to end: build (real weights), simulate, `mapdb query`, `mapdb eval` at the edges
 
 
-SAMPLE = Path(__file__).resolve().parents[1] / "sample_maps" / "sample_summer.tif"
+SAMPLE = Path(__file__).resolve().parents[1] / "mapdb" / "data" / "sample_maps" / "sample_summer.tif"
 
 
 def _place_sample(tmp_path, crs, transform):
@@ -395,8 +395,6 @@ def test_query_at_the_edges(tmp_path, place):
 
     from mapdb.simulate import simulate
 
-    if not SAMPLE.is_file():
-        pytest.skip(f"{SAMPLE} missing; run python tools/make_sample_map.py")
     if place == "antimeridian":  # projected, so that the simulator renders it (see its note)
         x, y = geo.from_lonlat(180.0, -17.0, "EPSG:32760")
         crs, tr = "EPSG:32760", from_origin(float(x) - 192, float(y) + 192, 0.5, 0.5)
