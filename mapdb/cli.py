@@ -269,19 +269,33 @@ def main(verbose: int, quiet: int) -> None:
               help="Tile imagery encoder quality (default 90).")
 @click.option("--chroma", type=click.Choice(["4:4:4", "4:2:0"]), default=None,
               help="JPEG chroma subsampling (default 4:4:4; WebP is always 4:2:0).")
+@click.option("--shard", "shard_text", default=None, metavar="I/N",
+              help="Build only shard I of N (0-based) of the tile grid; join them with `mapdb merge`.")
+@click.option("--executor", type=click.Choice(["inline", "local", "dask"]), default="inline",
+              show_default=True, help="Where tiles are read and extracted: this process, a local "
+              "Dask cluster of --workers processes, or the Dask cluster at --scheduler.")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Worker processes of --executor local (default 2).")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
+              help="Dask scheduler address for --executor dask.")
+@click.option("--scheduler-timeout", type=click.FloatRange(min=0, min_open=True), default=10.0,
+              show_default=True, help="Seconds to wait for the Dask scheduler.")
 @threads_opt
 @device_opt
 @overwrite_opt
 @clean_errors(interrupted=RESUME_HINT)
 def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, weights, index_kind,
-          batch_size, dem, dem_scale, force, threads, device, overwrite, compact=False,
-          dense_dtype=None, image_format=None, image_quality=None, chroma=None):
+          batch_size, dem, dem_scale, force, shard_text, executor, workers, scheduler,
+          scheduler_timeout, threads, device, overwrite, compact=False, dense_dtype=None,
+          image_format=None, image_quality=None, chroma=None):
     """Build a pack from GeoTIFF mosaics (or VRTs).
 
     \b
     Examples:
       $ mapdb build ortho.tif -o area.h5
       $ mapdb build a.tif b.tif -o area.h5 --gsd 0.5,1,2 --crs EPSG:32633
+      $ mapdb build region.vrt -o region.h5 --executor dask --scheduler tcp://10.0.0.5:8786
+      $ mapdb build region.vrt -o part0.h5 --shard 0/4     # then: mapdb merge part*.h5 -o region.h5
     """
     from mapdb.build import build as run_build
     from mapdb.pack import format_info, info
@@ -290,6 +304,8 @@ def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, we
                     min_valid=min_valid, bands=bands, preset=preset, weights=weights,
                     index=index_kind, batch_size=batch_size, threads=threads, device=device,
                     overwrite=overwrite, dem=dem, dem_scale=dem_scale, force=force,
+                    shard=_shard(shard_text), executor=executor, workers=workers,
+                    scheduler=scheduler, scheduler_timeout=scheduler_timeout,
                     compact=compact, dense_dtype=dense_dtype, image_format=image_format,
                     jpeg_quality=image_quality, chroma=chroma)
     click.echo(format_info(info(out)))
@@ -304,6 +320,18 @@ def _conf_file(text: str | None, outputs: dict) -> None:
             check_not_inputs(outputs, [Path(text)])
         except MapdbError as exc:
             raise click.ClickException(str(exc)) from None
+
+
+def _shard(text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise click.BadParameter(f"expected I/N such as 0/4, got {text!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise click.BadParameter(f"expected I/N with 0 <= I < N, got {text!r}")
+    return i, n
 
 
 def _conf_option(text: str | None) -> dict:
@@ -712,6 +740,80 @@ def verify(pack):
     click.echo(f"{pack}: OK")
 
 
+@main.command("merge")
+@click.argument("shards", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out", required=True, type=click.Path(path_type=Path),
+              help="Pack file to write (.h5).")
+@overwrite_opt
+@clean_errors(interrupted="nothing was written; run the same command again")
+def merge_cmd(shards, out, overwrite):
+    """Join the shard packs of one build (`mapdb build --shard I/N`) into one pack.
+
+    \b
+    Examples:
+      $ mapdb merge part0.h5 part1.h5 part2.h5 part3.h5 -o region.h5
+    """
+    from mapdb.pack import format_info, info
+    from mapdb.packops import merge
+
+    click.echo(format_info(info(merge(list(shards), out, overwrite=overwrite))))
+
+
+def _bbox(text: str | None):
+    if text is None:
+        return None
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != 4:
+        raise click.BadParameter(f"expected W,S,E,N in degrees, got {text!r}")
+    return vals
+
+
+@main.command("subset")
+@click.argument("pack", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out", required=True, type=click.Path(path_type=Path),
+              help="Mission pack to write (.h5).")
+@click.option("--bbox", "bbox_text", default=None, metavar="W,S,E,N",
+              help="Area as lon/lat degrees (WGS84).")
+@click.option("--geojson", type=click.Path(path_type=Path), default=None,
+              help="Area as GeoJSON (Multi)Polygons in lon/lat.")
+@click.option("--corridor", type=click.Path(path_type=Path), default=None,
+              help="A GPX track (or route): keep the tiles within --width-m / 2 of it.")
+@click.option("--width-m", type=click.FloatRange(min=0, min_open=True), default=500.0,
+              show_default=True, help="Corridor width (total, metres).")
+@click.option("--levels", "levels_text", default=None,
+              help="Keep only these levels (m/px), e.g. 0.5,1.")
+@overwrite_opt
+@clean_errors(interrupted="nothing was written; run the same command again")
+def subset_cmd(pack, out, bbox_text, geojson, corridor, width_m, levels_text, overwrite):
+    """Cut a pack to a mission area, for the drone's storage (index rebuilt).
+
+    A tile is kept when its footprint meets the area (or lies within half the corridor width of
+    the track).
+
+    \b
+    Examples:
+      $ mapdb subset region.h5 -o mission.h5 --bbox -97.75,30.25,-97.70,30.30
+      $ mapdb subset region.h5 -o mission.h5 --corridor plan.gpx --width-m 500 --levels 0.5
+    """
+    from mapdb import packops
+    from mapdb.pack import format_info, info
+
+    given = [x for x in (bbox_text, geojson, corridor) if x is not None]
+    if len(given) != 1:
+        raise click.UsageError("give exactly one of --bbox, --geojson, --corridor")
+    if bbox_text is not None:
+        area = packops.bbox_area(*_bbox(bbox_text))
+    elif geojson is not None:
+        area = packops.geojson_area(geojson)
+    else:
+        area = packops.corridor_area(corridor, width_m)
+    out = packops.subset(pack, out, area, levels=_floats(levels_text), overwrite=overwrite)
+    click.echo(format_info(info(out)))
+
+
 @main.command()
 @clean_errors
 def weights():
@@ -735,6 +837,111 @@ def demo(workdir, threads):
     from mapdb.demo import run_demo
 
     run_demo(workdir, threads=threads, echo=click.echo)
+
+
+# ------------------------------------------------------------------------------------ train
+@main.group()
+def train():
+    """Train the SASCM head or fine-tune the fine network on your own imagery (CPU-sized runs)."""
+
+
+_train_common = [
+    click.argument("sources", nargs=-1, required=True),
+    click.option("-o", "--output", required=True, type=click.Path(path_type=Path),
+                 help="Weights file to write (a PATH.run.json record goes beside it)."),
+    click.option("--val", "val_sources", multiple=True,
+                 help="Validation sources (named set or GeoTIFFs of one place), repeatable."),
+    click.option("--steps", type=click.IntRange(min=1), default=None, help="Optimiser steps."),
+    click.option("--minutes", type=click.FloatRange(min=0, min_open=True), default=None,
+                 help="Stop training after this much wall time."),
+    click.option("--seed", type=int, default=0, show_default=True),
+    click.option("--data-root", type=click.Path(path_type=Path), default=None,
+                 help="Folder of the named sets (default: $MAPDB_SHARED_DATA or ../shared/data)."),
+    threads_opt,
+    overwrite_opt,
+]
+
+
+def _train_options(fn):
+    for opt in reversed(_train_common):
+        fn = opt(fn)
+    return fn
+
+
+@train.command("sascm")
+@_train_options
+@click.option("--frames", type=click.IntRange(min=1), default=40, show_default=True,
+              help="Frames per place, date pair and gsd factor (each with a positive and a "
+              "negative tile).")
+@click.option("--batch", type=click.IntRange(min=1), default=4, show_default=True)
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=5e-4, show_default=True)
+@click.option("--epoch-steps", type=click.IntRange(min=1), default=100, show_default=True,
+              help="Validate and log every this many steps.")
+@click.option("--init", type=click.Path(path_type=Path), default=None,
+              help="Start from this head (default: the training-free path, see DESIGN.md).")
+@click.option("--preset", default="xfeat", show_default=True, help="Frozen backbone preset.")
+@click.option("--weights", type=click.Path(path_type=Path), default=None,
+              help="Backbone weights file (DINOv2 presets).")
+@click.option("--cache", type=click.Path(path_type=Path), default=None,
+              help="Keep rendered pairs' features here and reuse them.")
+@clean_errors
+def train_sascm_cmd(sources, output, val_sources, steps, minutes, seed, data_root, threads,
+                    overwrite, frames, batch, lr, epoch_steps, init, preset, weights, cache):
+    """Weakly supervised SASCM head: positive / negative (frame, tile) pairs of two dates.
+
+    SOURCES: named sets ('train', 'val', or a place such as 'levir-test_1') or GeoTIFFs of >= 2
+    co-registered dates of one place.
+
+    \b
+    Examples:
+      mapdb train sascm train --val val -o head.pt --minutes 15
+      mapdb train sascm early.tif late.tif -o head.pt --steps 500
+      mapdb query pack.h5 flight.csv -o fixes.csv --head head.pt
+    """
+    from mapdb.extract import set_threads
+    from mapdb.train import pairs, sascm
+    from mapdb.train.run import train_sascm
+
+    set_threads(threads)
+    tc = sascm.TrainConf(steps=steps or 600, minutes=minutes, batch=batch, lr=lr,
+                         epoch_steps=epoch_steps, seed=seed)
+    rec = train_sascm(sources, output, val_sources, pairs.PairConf(frames=frames), tc,
+                      preset=preset, weights=weights, cache_dir=cache, data_root=data_root,
+                      overwrite=overwrite, init=init, command=sys.argv)
+    click.echo(f"{output}: {rec['steps']} steps in {rec['train_seconds']:.0f} s")
+    for name, v in rec.get("validation", {}).items():
+        click.echo(f"  {name}: " + json.dumps(v))
+
+
+@train.command("fine")
+@_train_options
+@click.option("--pairs", "n_pairs", type=click.IntRange(min=1), default=200, show_default=True,
+              help="Warped training pairs.")
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=1e-5, show_default=True)
+@click.option("--epoch-steps", type=click.IntRange(min=1), default=50, show_default=True)
+@clean_errors
+def train_fine_cmd(sources, output, val_sources, steps, minutes, seed, data_root, threads,
+                   overwrite, n_pairs, lr, epoch_steps):
+    """Fine-tune XFeat (from the official weights) on synthetic warps of SOURCES.
+
+    \b
+    Examples:
+      mapdb train fine train --val val -o fine.pt --steps 200
+      mapdb query pack.h5 flight.csv -o fixes.csv --conf fine_weights=fine.pt
+    """
+    from mapdb.extract import set_threads
+    from mapdb.train import fine
+    from mapdb.train.run import train_fine
+
+    set_threads(threads)
+    tc = fine.FineTrainConf(steps=steps or 200, minutes=minutes, lr=lr, epoch_steps=epoch_steps,
+                            seed=seed)
+    rec = train_fine(sources, output, val_sources, n_pairs=n_pairs, train_conf=tc,
+                     data_root=data_root, overwrite=overwrite, command=sys.argv)
+    click.echo(f"{output}: {rec['steps']} steps in {rec['train_seconds']:.0f} s")
+    if rec["epochs"] and rec["epochs"][-1].get("val"):
+        click.echo(f"  val first: {json.dumps(rec['epochs'][0]['val'])}")
+        click.echo(f"  val last:  {json.dumps(rec['epochs'][-1]['val'])}")
 
 
 if __name__ == "__main__":

@@ -69,3 +69,7 @@ class DamagedTileError(DamagedPackError):
     def __init__(self, tile: int, message: str) -> None:
         super().__init__(message)
         self.tile = tile
+
+
+class ClusterError(MapdbError, ConnectionError):
+    """A Dask scheduler cannot be reached, or its workers cannot build this pack."""
