@@ -667,7 +667,7 @@ def with_build_opts(benches: Sequence[Benchmark], text: str,
     build (they enter the pack's cache key, so each setting gets its own pack)."""
     import inspect
 
-    from mapdb.build import build
+    from mapdb.build import build, build_pack
 
     try:
         opts = json.loads(text)
@@ -675,7 +675,8 @@ def with_build_opts(benches: Sequence[Benchmark], text: str,
         error(f"--build-opts: not JSON ({exc})")
     if not isinstance(opts, dict):
         error("--build-opts: must be a JSON object of mapdb.build.build keyword arguments")
-    known = set(inspect.signature(build).parameters) - {"inputs", "pack"}
+    known = {n for fn in (build, build_pack) for n, p in inspect.signature(fn).parameters.items()
+             if p.kind is not p.VAR_KEYWORD} - {"inputs", "pack"}
     unknown = sorted(set(opts) - known)
     if unknown:
         error(f"--build-opts: unknown key(s) {', '.join(unknown)}; build() takes "
