@@ -32,6 +32,17 @@ from mapdb.types import Tile
 logger = logging.getLogger(__name__)
 
 JPEG_QUALITY = 90  # tile imagery; fine matching at 0.5 m/px is insensitive above ~85
+# Storage encodings (benchmarks/size.md measures each: MB/km² and SR side by side). int8 dense
+# features (per-cell scale, cosine to float16 > 0.9998) localize every benchmark frame exactly as
+# float16 did at 0.57 of the pack size; the tile imagery stays as it was.
+DENSE_DTYPE = "int8"
+IMAGE_FORMAT = "jpeg"
+CHROMA = "4:4:4"
+CHROMAS = ("4:4:4", "4:2:0")
+# `--compact`: the smallest combination measured that kept SR on both benchmarks (4.7 MB/km² at
+# 0.5 m/px; benchmarks/size.md). WebP at quality 50-70 is smaller still (3.4-3.8 MB/km²) and as
+# good at 0.5 m/px, but lost 5-11 points of SR on the 5 m/px NAIP benchmark.
+COMPACT = {"dense_dtype": "int4", "image_format": "jpeg", "jpeg_quality": 75, "chroma": "4:2:0"}
 RESERVE_MARGIN = 1 << 20  # bytes beyond a batch's own that must be writable before it is written
 
 
@@ -39,13 +50,47 @@ def partial_path(pack: Path) -> Path:
     return pack.with_name(pack.name + ".partial")
 
 
-def encode_jpeg(array: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
+def encode_jpeg(array: np.ndarray, quality: int = JPEG_QUALITY, image_format: str = IMAGE_FORMAT,
+                chroma: str = CHROMA) -> bytes:
+    """One tile's image file: JPEG (chroma 4:4:4 or 4:2:0) or lossy WebP (always 4:2:0)."""
     from PIL import Image
 
     buf = io.BytesIO()
     # Fixed encoder settings keep the bytes identical between an interrupted and a full build.
-    Image.fromarray(array).save(buf, format="JPEG", quality=quality, subsampling=0, optimize=False)
+    if image_format == "webp":
+        Image.fromarray(array).save(buf, format="WEBP", quality=quality, method=4)
+    else:
+        Image.fromarray(array).save(buf, format="JPEG", quality=quality, optimize=False,
+                                    subsampling=0 if chroma == "4:4:4" else 2)
     return buf.getvalue()
+
+
+def resolve_encoding(compact: bool, dense_dtype: Optional[str], image_format: Optional[str],
+                     jpeg_quality: Optional[int], chroma: Optional[str]) -> dict:
+    """The storage encoding of a build: the defaults, or `COMPACT`'s with `compact`, each
+    overridden by a value given; refused with one line when out of range."""
+    from mapdb.pack import DENSE_DTYPES, IMAGE_FORMATS
+
+    base = dict(COMPACT) if compact else {"dense_dtype": DENSE_DTYPE, "image_format": IMAGE_FORMAT,
+                                          "jpeg_quality": JPEG_QUALITY, "chroma": CHROMA}
+    given = {"dense_dtype": dense_dtype, "image_format": image_format,
+             "jpeg_quality": jpeg_quality, "chroma": chroma}
+    enc = {**base, **{k: v for k, v in given.items() if v is not None}}
+    if enc["dense_dtype"] not in DENSE_DTYPES:
+        raise InputError(f"--dense must be one of {', '.join(DENSE_DTYPES)}, "
+                         f"got {enc['dense_dtype']!r}")
+    if enc["image_format"] not in IMAGE_FORMATS:
+        raise InputError(f"--image-format must be one of {', '.join(IMAGE_FORMATS)}, "
+                         f"got {enc['image_format']!r}")
+    if enc["chroma"] not in CHROMAS:
+        raise InputError(f"--chroma must be one of {', '.join(CHROMAS)}, got {enc['chroma']!r}")
+    q = enc["jpeg_quality"]
+    if isinstance(q, bool) or not isinstance(q, (int, np.integer)) or not 1 <= q <= 100:
+        raise InputError(f"--image-quality must be an integer 1..100, got {q!r}")
+    if enc["image_format"] == "webp":
+        enc["chroma"] = "4:2:0"  # lossy WebP has no other
+    enc["jpeg_quality"] = int(q)
+    return enc
 
 
 def keep_tile(tile: Tile, min_valid: float, source_valid_px: Optional[float]) -> bool:
@@ -123,9 +168,11 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
           min_valid: float = 0.5, bands: Optional[list[int]] = None, preset: str = "xfeat",
           weights: Optional[Path] = None, index: str = "auto", batch_size: int = 8,
           threads: Optional[int] = None, device: str = "cpu", overwrite: bool = False,
-          bounds_lonlat: Optional[tuple] = None, jpeg_quality: int = JPEG_QUALITY,
+          bounds_lonlat: Optional[tuple] = None, jpeg_quality: Optional[int] = None,
           progress: bool = True, pretrained: bool = True, dem: Optional[Path] = None,
-          dem_scale: float = 1.0, force: bool = False, shard: Optional[tuple[int, int]] = None,
+          dem_scale: float = 1.0, force: bool = False, compact: bool = False,
+          dense_dtype: Optional[str] = None, image_format: Optional[str] = None,
+          chroma: Optional[str] = None, shard: Optional[tuple[int, int]] = None,
           session=None, chunk_tiles: Optional[int] = None) -> Path:
     """Build `pack` from `inputs`; resumes `pack.partial` when a previous run was interrupted.
 
@@ -133,6 +180,8 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     each tile stores on a small grid, so the query solves camera poses over relief.
     The plan (tiles, pack size, memory, time: `mapdb.plan`) is logged before any tile is made,
     and a plan that would not fit the disk or the memory is refused (PlanError) unless `force`.
+    Storage (`resolve_encoding`): `dense_dtype` float16 / int8 / int4 (per-cell scale),
+    `image_format` jpeg / webp at `jpeg_quality` with `chroma`; `compact` starts from `COMPACT`.
     `shard` (i, n): build only shard i of n of the candidate grid (`shard_range`); `mapdb merge`
     joins the n shard packs into the pack of a whole build.
     `session`: a `distributed.Session` whose Dask workers read and extract the tiles (None:
@@ -155,6 +204,8 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     tiling.stride_px(tile_px, overlap)  # the one overlap check, before any file is opened
     if batch_size < 1:
         raise InputError(f"--batch-size must be at least 1, got {batch_size}")
+    enc = resolve_encoding(compact, dense_dtype, image_format, jpeg_quality, chroma)
+    jpeg_quality = enc["jpeg_quality"]
 
     mosaics = [tiling.open_mosaic(p, bands) for p in inputs]
     wcrs = tiling.working_crs(mosaics, crs)
@@ -179,7 +230,9 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     build_args = {"crs": crs, "gsd": gsds, "tile_px": tile_px, "overlap": overlap,
                   "min_valid": min_valid, "bands": bands, "preset": preset, "index": index,
                   "batch_size": batch_size, "bounds_lonlat": bounds_lonlat,
-                  "jpeg_quality": jpeg_quality,
+                  "jpeg_quality": jpeg_quality, "compact": compact,
+                  "dense_dtype": enc["dense_dtype"], "image_format": enc["image_format"],
+                  "chroma": enc["chroma"],
                   "dem": None if dem is None else str(dem), "dem_scale": dem_scale}
     dense_cells = tile_px // minfo["dense_stride"]
     lo, hi = 0, len(specs)
@@ -201,6 +254,8 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
         "build_args": build_args,
         "inputs": input_records,
         "jpeg_quality": jpeg_quality,
+        "encoding": {"dense": enc["dense_dtype"], "image": enc["image_format"],
+                     "quality": jpeg_quality, "chroma": enc["chroma"]},
         "area_km2": float(sum(m.valid_area_m2 for m in mosaics) / 1e6),
         "dem": None if terrain_dem is None else _dem_record(terrain_dem),
     }
@@ -216,7 +271,8 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     try:
         writer = PackWriter.open(part, manifest, tile_px=tile_px, global_dim=minfo["global_dim"],
                                  dense_shape=(dense_cells, dense_cells, minfo["dense_dim"]),
-                                 fingerprint=fp, height_grid=_grid(terrain_dem))
+                                 fingerprint=fp, height_grid=_grid(terrain_dem),
+                                 dense_dtype=enc["dense_dtype"])
     except OSError as exc:
         raise write_error(exc, part) from None
     start = max(writer.last_candidate + 1, lo)
@@ -241,7 +297,7 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
                 mosaics=tuple(mosaics), crs_wkt=wcrs.to_wkt(), gsds=tuple(gsds), tile_px=tile_px,
                 min_valid=min_valid, source_valid_px=source_valid_px, preset=preset,
                 weights=None if weights is None else str(weights), device=device,
-                pretrained=pretrained, threads=threads, jpeg_quality=jpeg_quality,
+                pretrained=pretrained, threads=threads, jpeg_quality=jpeg_quality, encoding=enc,
                 dem=None if dem is None else str(dem), dem_scale=dem_scale,
                 batch_size=batch_size, models=manifest["models"], mapdb_version=__version__)
             for rows in distributed.run(session, job, todo, chunk_tiles=chunk_tiles,
@@ -263,13 +319,13 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
                     if keep_tile(tile, min_valid, source_valid_px[(spec.source, spec.level)]):
                         batch.append((spec.index, tile))
                     if len(batch) == batch_size:
-                        _write_batch(writer, model, batch, wcrs, device, jpeg_quality, terrain_dem)
+                        _write_batch(writer, model, batch, wcrs, device, enc, terrain_dem)
                         kept_this_run += len(batch)
                         batch = []
                         rate = kept_this_run / (time.perf_counter() - t0)
                         bar.set_postfix_str(f"{rate:.1f} tiles/s")
             if batch:
-                _write_batch(writer, model, batch, wcrs, device, jpeg_quality, terrain_dem)
+                _write_batch(writer, model, batch, wcrs, device, enc, terrain_dem)
                 kept_this_run += len(batch)
     except OSError as exc:
         writer.close()
@@ -358,9 +414,9 @@ def shard_range(n_candidates: int, i: int, n: int) -> tuple[int, int]:
     return (n_candidates * i) // n, (n_candidates * (i + 1)) // n
 
 
-def _write_batch(writer, model, batch: list[tuple[int, Tile]], crs, device: str, quality: int,
+def _write_batch(writer, model, batch: list[tuple[int, Tile]], crs, device: str, enc: dict,
                  dem=None) -> None:
-    append_rows(writer, tile_rows(model, batch, crs, device, quality, dem))
+    append_rows(writer, tile_rows(model, batch, crs, device, enc, dem))
 
 
 def append_rows(writer, rows: dict) -> None:
@@ -373,9 +429,10 @@ def append_rows(writer, rows: dict) -> None:
     writer.append(rows)
 
 
-def tile_rows(model, batch: list[tuple[int, Tile]], crs, device: str, quality: int,
+def tile_rows(model, batch: list[tuple[int, Tile]], crs, device: str, enc: dict,
               dem=None) -> dict:
-    """The pack rows (a `PackWriter.append` batch) of (candidate ordinal, tile) pairs."""
+    """The pack rows (a `PackWriter.append` batch) of (candidate ordinal, tile) pairs, stored
+    as `enc` says (`resolve_encoding`)."""
     from mapdb import extract, geo
 
     tiles = [t for _, t in batch]
@@ -391,8 +448,11 @@ def tile_rows(model, batch: list[tuple[int, Tile]], crs, device: str, quality: i
         "valid": np.array([tl.valid_fraction for tl in tiles], np.float32),
         "candidate": np.array([i for i, _ in batch], np.int64),
         "global": feats["global"].astype(np.float32),
-        "dense": feats["dense"].astype(np.float16),
-        "jpeg": [encode_jpeg(tl.array, quality) for tl in tiles],
+        # quantized packs code the float32 features themselves (PackWriter), not a float16 copy
+        "dense": feats["dense"].astype(np.float16 if enc["dense_dtype"] == "float16"
+                                       else np.float32),
+        "jpeg": [encode_jpeg(tl.array, enc["jpeg_quality"], enc["image_format"], enc["chroma"])
+                 for tl in tiles],
         "mask": np.stack([tl.mask for tl in tiles]),
         **({} if dem is None else {"height": _heights(dem, crs, tiles)}),
     }

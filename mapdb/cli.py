@@ -257,6 +257,18 @@ def main(verbose: int, quiet: int) -> None:
               show_default=True, help="Multiply DEM values by this to get metres (0.3048 for feet).")
 @click.option("--force", is_flag=True, help="Build even when the plan (printed first) does not "
               "fit the free disk or the available memory.")
+@click.option("--compact", is_flag=True, help="Small pack: int4 features and 4:2:0 JPEG tiles at "
+              "quality 75 (benchmarks/size.md: MB/km² and SR of each encoding); the options below "
+              "override it.")
+@click.option("--dense", "dense_dtype", type=click.Choice(["float16", "int8", "int4"]),
+              default=None, help="Dense feature storage (default int8 with a per-cell scale; int4 "
+              "halves it again; float16 as packs before schema 4).")
+@click.option("--image-format", type=click.Choice(["jpeg", "webp"]), default=None,
+              help="Tile imagery format (default jpeg).")
+@click.option("--image-quality", type=click.IntRange(1, 100), default=None,
+              help="Tile imagery encoder quality (default 90).")
+@click.option("--chroma", type=click.Choice(["4:4:4", "4:2:0"]), default=None,
+              help="JPEG chroma subsampling (default 4:4:4; WebP is always 4:2:0).")
 @click.option("--shard", "shard_text", default=None, metavar="I/N",
               help="Build only shard I of N (0-based) of the tile grid; join them with `mapdb merge`.")
 @click.option("--executor", type=click.Choice(["inline", "local", "dask"]), default="inline",
@@ -274,7 +286,8 @@ def main(verbose: int, quiet: int) -> None:
 @clean_errors(interrupted=RESUME_HINT)
 def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, weights, index_kind,
           batch_size, dem, dem_scale, force, shard_text, executor, workers, scheduler,
-          scheduler_timeout, threads, device, overwrite):
+          scheduler_timeout, threads, device, overwrite, compact=False, dense_dtype=None,
+          image_format=None, image_quality=None, chroma=None):
     """Build a pack from GeoTIFF mosaics (or VRTs).
 
     \b
@@ -292,7 +305,9 @@ def build(inputs, pack, crs, gsd, tile_px, overlap, min_valid, bands, preset, we
                     index=index_kind, batch_size=batch_size, threads=threads, device=device,
                     overwrite=overwrite, dem=dem, dem_scale=dem_scale, force=force,
                     shard=_shard(shard_text), executor=executor, workers=workers,
-                    scheduler=scheduler, scheduler_timeout=scheduler_timeout)
+                    scheduler=scheduler, scheduler_timeout=scheduler_timeout,
+                    compact=compact, dense_dtype=dense_dtype, image_format=image_format,
+                    jpeg_quality=image_quality, chroma=chroma)
     click.echo(format_info(info(out)))
 
 

@@ -62,6 +62,7 @@ class Job:
     dem_scale: float
     batch_size: int
     models: dict = field(default_factory=dict)  # the client's manifest["models"]: checked
+    encoding: dict = field(default_factory=dict)  # build.resolve_encoding: how rows are stored
     mapdb_version: str = ""
 
     @property
@@ -129,7 +130,7 @@ def run_chunk(job: Job, specs: Sequence[TileSpec]) -> dict:
         if keep_tile(tile, job.min_valid, job.source_valid_px[(spec.source, spec.level)]):
             kept.append((spec.index, tile))
     bs = job.batch_size
-    batches = [tile_rows(model, kept[i:i + bs], crs, job.device, job.jpeg_quality, dem)
+    batches = [tile_rows(model, kept[i:i + bs], crs, job.device, job.encoding, dem)
                for i in range(0, len(kept), bs)]
     models = {"backbone": {k: minfo[k] for k in job.models.get("backbone", {})}}
     return {"batches": batches, "candidates": len(specs), "pid": os.getpid(), "models": models,

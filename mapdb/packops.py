@@ -40,7 +40,7 @@ BLOCK_BYTES = 8 * 1024 * 1024  # rows copied per block: about this many uncompre
 # Manifest entries two shards of one build share; anything else may differ (created, paths,
 # counts, checksums, the shard itself, the batch size).
 SAME_BUILD_KEYS = ("schema_version", "crs_wkt", "levels", "tile_px", "overlap", "min_valid",
-                   "preset", "models", "jpeg_quality")
+                   "preset", "models", "jpeg_quality", "encoding")
 RUN_ONLY_ARGS = ("shard", "batch_size", "dem")  # build_args that may differ between shards
 
 
