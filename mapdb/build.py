@@ -188,7 +188,6 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     this process); `chunk_tiles` candidates per Dask task. Returns the path of the finished pack.
     """
     from mapdb import extract, geo, tiling
-    from mapdb import index as faiss_index
     from mapdb.pack import PackWriter
     from mapdb.weights import file_sha256
 
@@ -306,27 +305,10 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
                 kept_this_run += len(rows["jpeg"])
                 bar.set_postfix_str(f"{kept_this_run / (time.perf_counter() - t0):.1f} tiles/s")
             todo = []  # done: the inline loop below sees no tile
-        with tiling.TileReader(mosaics, wcrs, gsds, tile_px) as reader:
-            def tiles():
-                for spec in todo:
-                    yield spec, reader.read(spec)
-
-            batch: list[tuple[int, Tile]] = []
-            # closing(): the prefetch thread stops before the reader closes, on any exit
-            with contextlib.closing(_prefetch(tiles())) as items:
-                for spec, tile in items:
-                    bar.update(1)
-                    if keep_tile(tile, min_valid, source_valid_px[(spec.source, spec.level)]):
-                        batch.append((spec.index, tile))
-                    if len(batch) == batch_size:
-                        _write_batch(writer, model, batch, wcrs, device, enc, terrain_dem)
-                        kept_this_run += len(batch)
-                        batch = []
-                        rate = kept_this_run / (time.perf_counter() - t0)
-                        bar.set_postfix_str(f"{rate:.1f} tiles/s")
-            if batch:
-                _write_batch(writer, model, batch, wcrs, device, enc, terrain_dem)
-                kept_this_run += len(batch)
+        if todo:
+            _build_inline(writer, model, todo, tiling.TileReader(mosaics, wcrs, gsds, tile_px),
+                          min_valid, source_valid_px, batch_size, wcrs, device, enc, terrain_dem,
+                          bar)
     except OSError as exc:
         writer.close()
         raise write_error(exc, part) from None
@@ -335,6 +317,41 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
         raise
     finally:
         bar.close()
+
+    _finalize(writer, part, pack, manifest, index, lo, hi, min_valid)
+    return pack
+
+
+def _build_inline(writer, model, todo: list, reader, min_valid: float, source_valid_px: dict,
+                  batch_size: int, crs, device: str, enc: dict, dem, bar) -> None:
+    """Read, extract and append the `todo` candidates in this process (a reader thread ahead of
+    the backbone), `batch_size` kept tiles at a time."""
+    kept, t0 = 0, time.perf_counter()
+    with reader:
+        def tiles():
+            for spec in todo:
+                yield spec, reader.read(spec)
+
+        batch: list[tuple[int, Tile]] = []
+        # closing(): the prefetch thread stops before the reader closes, on any exit
+        with contextlib.closing(_prefetch(tiles())) as items:
+            for spec, tile in items:
+                bar.update(1)
+                if keep_tile(tile, min_valid, source_valid_px[(spec.source, spec.level)]):
+                    batch.append((spec.index, tile))
+                if len(batch) == batch_size:
+                    _write_batch(writer, model, batch, crs, device, enc, dem)
+                    kept += len(batch)
+                    batch = []
+                    bar.set_postfix_str(f"{kept / (time.perf_counter() - t0):.1f} tiles/s")
+        if batch:
+            _write_batch(writer, model, batch, crs, device, enc, dem)
+
+
+def _finalize(writer, part: Path, pack: Path, manifest: dict, index: str, lo: int, hi: int,
+              min_valid: float) -> None:
+    """Index the committed tiles, finish the manifest and move the partial file into place."""
+    from mapdb import index as faiss_index
 
     n = writer.committed
     if n == 0:
@@ -358,7 +375,6 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     os.replace(part, pack)
     logger.info("wrote %s: %d tiles (%d skipped below %.0f%% valid)", pack, n, hi - lo - n,
                 100 * min_valid)
-    return pack
 
 
 def _plan(counts, gsds, tile_px: int, batch_size: int, minfo: dict, pack: Path, force: bool):

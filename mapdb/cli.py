@@ -509,13 +509,18 @@ def query(pack, flight, fixes, geojson, kml, gpx, top_k, gsd, min_inliers, rotat
 
 
 # -- mapdb run: live mode ----------------------------------------------------------------------
+def _csv_floats(text: str) -> list[float]:
+    """'a,b,c' -> floats; [] when any part is not a number (the caller names the format)."""
+    try:
+        return [float(v) for v in text.split(",")]
+    except ValueError:
+        return []
+
+
 def _latlon_alt(text: str | None) -> tuple | None:
     if text is None:
         return None
-    try:
-        vals = [float(v) for v in text.split(",")]
-    except ValueError:
-        vals = []
+    vals = _csv_floats(text)
     if len(vals) not in (2, 3) or not (-90 <= vals[0] <= 90 and -180 <= vals[1] <= 180):
         raise click.BadParameter(f"expected LAT,LON[,ALT_AMSL_M] in degrees, got {text!r}",
                                  param_hint="--origin")
@@ -762,10 +767,7 @@ def merge_cmd(shards, out, overwrite):
 def _bbox(text: str | None):
     if text is None:
         return None
-    try:
-        vals = [float(v) for v in text.split(",")]
-    except ValueError:
-        vals = []
+    vals = _csv_floats(text)
     if len(vals) != 4:
         raise click.BadParameter(f"expected W,S,E,N in degrees, got {text!r}")
     return vals
