@@ -111,6 +111,12 @@ def _coerce(where: str, key: str, value: Any, typ: Any, meta: Mapping) -> Any:
         if not isinstance(value, Mapping):
             raise bad(f"a mapping of {typ._name} keys")
         return typ.from_dict(value)
+    if typing.get_origin(typ) is tuple:  # tuple[float, ...]: a non-empty list of numbers
+        item = typing.get_args(typ)[0]
+        if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, Sequence) \
+                or not value:
+            raise bad("a non-empty list of numbers")
+        return tuple(_coerce(where, key, v, item, meta) for v in value)
     if typ is bool:
         if not isinstance(value, bool):
             raise bad("true or false")

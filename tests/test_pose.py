@@ -116,3 +116,93 @@ def test_local_frame_carries_convergence_and_scale():
     assert 99.9 < math.hypot(*g) < 100.1  # UTM scale near 1
     assert math.degrees(math.atan2(g[0], g[1])) < -1.0  # grid north is east of true north here
     assert np.allclose(frame.to_local(frame.to_grid(en)), en)
+
+
+def _flight(rng, tilt_max, n_frames=12, noise=2.0, n=50):
+    k = Intrinsics.centred(640, 480, 554.0)
+    out = []
+    for i in range(n_frames):
+        tilt = rng.uniform(0.6, 1.0) * tilt_max
+        az = math.radians(rng.uniform(0, 360))
+        roll, pitch = tilt * math.sin(az), tilt * math.cos(az)
+        img, world, frame, c = scene(rng, rng.uniform(0, 360), roll, pitch, 150.0, k, n=n,
+                                     noise=noise)
+        out.append((img, world, frame, c, k))
+    return out
+
+
+def _errors(flight, solve):
+    errs = []
+    for img, world, frame, c, k in flight:
+        p = solve(img, world, k, frame)
+        gx, gy = frame.to_grid(c[:2])
+        errs.append(math.hypot(p.x - gx, p.y - gy))
+    return np.array(errs)
+
+
+KAPPA = 6.1  # the query's residual inflation: a single frame's tilt is then uncertain by degrees
+
+
+@pytest.mark.parametrize("tilt_max, regime", [(10.0, 10.0), (0.5, 1.0)])
+def test_tilt_regimes_learn_the_flight(tilt_max, regime):
+    """Without a logged attitude the flight's fixes pick its tilt regime: a banking fixed wing
+    ends with the wide prior (and beats the old single 3-degree nadir prior), a gimbal flight
+    with the tight one (and is no worse)."""
+    rng = np.random.default_rng(7 + int(tilt_max))
+    flight = _flight(rng, tilt_max)
+    memory = pose.TiltMemory((1.0, 3.0, 10.0))
+
+    def regimes(img, world, k, frame):
+        p, log_z = pose.solve_regimes(img, world, k, frame, memory, KAPPA)
+        memory.learn(log_z)
+        assert p.method == "pnp+tilt regimes" and p.cov_tilt.shape == (2, 2)
+        return p
+
+    nadir3 = _errors(flight, lambda i, w, k, f: pose.solve(i, w, k, f, prior=pose.AttitudePrior(),
+                                                            inflation=KAPPA))
+    mixed = _errors(flight, regimes)
+    belief = memory.belief()
+    assert max(belief, key=belief.get) == regime and belief[regime] > 0.9, belief
+    if regime == 10.0:
+        assert np.median(mixed) < 0.7 * np.median(nadir3), (mixed, nadir3)
+    else:
+        assert np.median(mixed) <= 1.15 * np.median(nadir3), (mixed, nadir3)
+
+
+def test_one_frame_cannot_swing_the_flight():
+    memory = pose.TiltMemory((1.0, 3.0, 10.0))
+    for _ in range(5):
+        memory.learn(np.array([0.0, -1.0, -4.0]))
+    memory.learn(np.array([-500.0, -400.0, 0.0]))  # one (false) frame, overwhelming evidence
+    assert max(memory.belief(), key=memory.belief().get) == 1.0
+    w = memory.weights(np.array([0.0, np.nan, -np.inf]))  # a degenerate fit: no evidence
+    assert np.isfinite(w).all() and w.sum() == pytest.approx(1.0)
+    memory.reset()
+    assert memory.belief() == pytest.approx({1.0: 1 / 3, 3.0: 1 / 3, 10.0: 1 / 3})
+
+
+def test_mixture_covariance_holds_the_spread():
+    a = pose._Fit(np.array([10.0, 0, 0, 0, 0, 100]), 0.0, np.eye(6))
+    b = pose._Fit(np.array([370.0, 0, 0, 4, 0, 100]), 0.0, np.eye(6))
+    mean, cov = pose.mixture([a, b], np.array([0.5, 0.5]))
+    assert mean[0] == pytest.approx(10.0) and mean[3] == pytest.approx(2.0)  # yaw wraps
+    assert cov[3, 3] == pytest.approx(1.0 + 4.0) and cov[4, 4] == pytest.approx(1.0)
+
+
+def test_the_solver_learns_only_from_ok_fixes():
+    from types import SimpleNamespace
+
+    from mapdb.query.conf import QueryConf
+
+    solver = pose.CameraSolver(SimpleNamespace(levels=[0.5], tile_px=512), None, QueryConf())
+    solver._pending = ("a.jpg", np.array([0.0, -3.0, -3.0]))
+    solver.observe("a.jpg", ok=False)  # refused or inconsistent: maybe a false match
+    assert solver.tilt.belief()[1.0] == pytest.approx(1 / 3)
+    solver._pending = ("b.jpg", np.array([0.0, -3.0, -3.0]))
+    solver.observe("c.jpg", ok=True)  # a resumed row of another frame
+    assert solver.tilt.belief()[1.0] == pytest.approx(1 / 3)
+    solver._pending = ("d.jpg", np.array([0.0, -3.0, -3.0]))
+    solver.observe("d.jpg", ok=True)
+    assert solver.tilt.belief()[1.0] > 0.9
+    solver.new_flight()
+    assert solver.tilt.belief()[1.0] == pytest.approx(1 / 3)

@@ -153,7 +153,7 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     packs, runs = ensure(args.workdir, args.frames)
     # 1. kappa from poses without any attitude prior
-    free = {"pose_inflation": 1.0, "free_tilt_sigma_deg": 90.0}
+    free = {"pose_inflation": 1.0, "free_tilt_sigmas_deg": [90.0]}
     d2 = []
     for f, csv_path in runs:
         for r in collect(packs[f["pack"]], csv_path, free, with_attitude=False):

@@ -129,10 +129,12 @@ class Localizer:
         """Forget what the previous frames taught (track, yaw offset): the next frame starts a
         flight. The pack's caches stay."""
         self.flight.reset()
+        self.solver.new_flight()
 
     def observe(self, frame: Frame, fix: Fix) -> None:
         """Learn from a fix of this flight (made now, or read back when a query resumes)."""
         self.flight.observe(frame, fix)
+        self.solver.observe(frame.name, fix.status is Status.OK)
 
     def _check_models(self, info: dict) -> None:
         want = self.pack.manifest["models"]["backbone"]

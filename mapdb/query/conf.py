@@ -67,8 +67,10 @@ class QueryConf(Conf):
     attitude_sigma_deg: float = option(1.0, "1-sigma of a logged camera attitude (gimbal, "
                                        "autopilot), degrees: how much the pose trusts it",
                                        min=0, min_open=True)
-    free_tilt_sigma_deg: float = option(3.0, "without a logged attitude: 1-sigma of the camera's "
-                                        "tilt from nadir, degrees", min=0, min_open=True)
+    free_tilt_sigmas_deg: tuple[float, ...] = option(
+        (1.0, 3.0, 10.0), "without a logged attitude: the tilt regimes a flight may fly in "
+        "(1-sigma from nadir, degrees: gimbal, multirotor, fixed wing); its fixes' evidence picks "
+        "among them", min=0, min_open=True, max=60)
     pose_inflation: float = option(6.1, "reprojection residuals are worth this much less than "
                                    "independent ones (correlated matching errors); calibrated",
                                    min=1)

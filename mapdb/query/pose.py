@@ -315,8 +315,18 @@ def robust_sigma(res: np.ndarray) -> float:
     return max(0.25, 1.4826 * float(np.median(np.abs(res))))
 
 
-def _map_pose(obj, img, k: Intrinsics, sol, frame: LocalFrame, method: str,
-              prior: Optional[AttitudePrior], inflation: float) -> CameraPose:
+@dataclass(frozen=True)
+class _Fit:
+    """A maximum a posteriori pose: parameters (yaw, roll, pitch, centre east, north, up), the
+    cost it minimised (robust reprojection chi-square + the prior's) and its covariance."""
+
+    p: np.ndarray
+    cost: float
+    cov: np.ndarray  # (6, 6)
+
+
+def _map_fit(obj, img, k: Intrinsics, sol, prior: Optional[AttitudePrior],
+             inflation: float) -> _Fit:
     """Levenberg-Marquardt on (yaw, roll, pitch, centre): Huber-weighted reprojection residuals
     over sigma x inflation, plus the prior's tilt residuals; covariance from the same system."""
     r, _ = cv2.Rodrigues(sol[0])
@@ -356,13 +366,112 @@ def _map_pose(obj, img, k: Intrinsics, sol, frame: LocalFrame, method: str,
         cov = np.linalg.inv(jac.T @ jac)
     except np.linalg.LinAlgError:
         cov = np.full((6, 6), np.inf)
+    return _Fit(p, cost, cov)
+
+
+def log_evidence(fit: _Fit, sigma_deg: float) -> float:
+    """log p(matches | tilt prior of 1-sigma `sigma_deg` about nadir), Laplace's approximation
+    about the MAP pose (up to what every prior shares): the fit's cost, the prior's
+    normalisation and the posterior's volume. A wide prior pays for its volume unless the
+    perspective of the matches asks for a tilt the narrow one forbids."""
+    sign, logdet = np.linalg.slogdet(fit.cov)
+    if sign <= 0 or not np.isfinite(logdet):
+        return -np.inf
+    return -0.5 * fit.cost - math.log(2 * math.pi * sigma_deg ** 2) + 0.5 * logdet
+
+
+def _pose_of(p: np.ndarray, cov: np.ndarray, obj, img, k: Intrinsics, frame: LocalFrame,
+             method: str) -> CameraPose:
     rv, tv = _params_to_rt(p)
     res = _reprojection(obj, img, k, rv, tv)
     x, y = frame.to_grid(p[3:5])
     return CameraPose(float(x), float(y), float(p[5]), float(p[0] % 360.0), float(p[1]),
                       float(p[2]), float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))), len(obj),
-                      cov[3:5, 3:5], k.focal_px, False, method + "+prior" if prior else method,
-                      cov[1:3, 1:3])
+                      cov[3:5, 3:5], k.focal_px, False, method, cov[1:3, 1:3])
+
+
+def _map_pose(obj, img, k: Intrinsics, sol, frame: LocalFrame, method: str,
+              prior: Optional[AttitudePrior], inflation: float) -> CameraPose:
+    fit = _map_fit(obj, img, k, sol, prior, inflation)
+    return _pose_of(fit.p, fit.cov, obj, img, k, frame, method + "+prior" if prior else method)
+
+
+def mixture(fits: list[_Fit], weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and covariance of the poses `fits` weighted by `weights` (summing to 1): the
+    covariance holds each pose's own and the spread between them."""
+    w = np.asarray(weights, np.float64)
+    ps = np.array([f.p for f in fits])
+    ps[:, 0] = ps[0, 0] + (ps[:, 0] - ps[0, 0] + 180.0) % 360.0 - 180.0  # yaw about the first
+    mean = w @ ps
+    cov = sum(wi * (f.cov + np.outer(pi - mean, pi - mean)) for wi, f, pi in zip(w, fits, ps))
+    return mean, cov
+
+
+EVIDENCE_CLIP = 3.0  # one frame shifts the flight's belief in a regime by at most e^3
+
+
+@dataclass
+class TiltMemory:
+    """Which tilt regime a flight without a logged attitude flies in: a gimbal holding the camera
+    within a degree of nadir, a multirotor leaning a few degrees, a fixed wing banking ten.
+
+    Each regime is a zero-mean tilt prior (`sigmas`, 1-sigma degrees). A single near-nadir frame
+    barely tells them apart (perspective errors of a pixel blur its tilt by degrees), but the
+    regime is the flight's, not the frame's: the log-evidence of every fix adds up, each frame's
+    contribution clipped (`EVIDENCE_CLIP`) so a false fix cannot swing it, and each pose is the
+    mixture of the regimes' poses under the flight's belief so far (this frame included)."""
+
+    sigmas: tuple
+    log_belief: np.ndarray = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.log_belief = np.zeros(len(self.sigmas))
+
+    @staticmethod
+    def clipped(log_z: np.ndarray) -> np.ndarray:
+        z = np.asarray(log_z, np.float64)
+        if not np.isfinite(z).any():
+            return np.zeros_like(z)
+        z = np.where(np.isfinite(z), z, -np.inf) - np.max(z[np.isfinite(z)])
+        return np.maximum(z, -EVIDENCE_CLIP)
+
+    def weights(self, log_z: np.ndarray) -> np.ndarray:
+        """The regimes' posterior weights for a frame of evidence `log_z`."""
+        b = self.log_belief + self.clipped(log_z)
+        w = np.exp(b - b.max())
+        return w / w.sum()
+
+    def learn(self, log_z: np.ndarray) -> None:
+        self.log_belief = self.log_belief + self.clipped(log_z)
+        self.log_belief -= self.log_belief.max()
+
+    def belief(self) -> dict:
+        w = np.exp(self.log_belief - self.log_belief.max())
+        return {float(s): float(v) for s, v in zip(self.sigmas, w / w.sum())}
+
+
+def solve_regimes(img: np.ndarray, world: np.ndarray, k: Intrinsics, frame: LocalFrame,
+                  memory: TiltMemory, inflation: float = 1.0,
+                  method: str = "pnp") -> tuple[Optional[CameraPose], np.ndarray]:
+    """The pose of a frame without a logged attitude: one MAP pose per tilt regime of
+    `memory`, combined under the flight's belief; also the frame's log-evidence per regime
+    (for `memory.learn` once the fix is accepted). (None, []) when the pose does not solve."""
+    img = np.asarray(img, np.float64)
+    world = np.asarray(world, np.float64)
+    if len(img) < MIN_POINTS:
+        return None, np.zeros(0)
+    obj = np.column_stack([frame.to_local(world[:, :2]), world[:, 2]])
+    sol = solve_pnp(obj, img, k) if method == "pnp" else solve_homography(obj, img, k)
+    if sol is None:
+        return None, np.zeros(0)
+    fits = [_map_fit(obj, img, k, sol, AttitudePrior(0.0, 0.0, s), inflation)
+            for s in memory.sigmas]
+    log_z = np.array([log_evidence(f, s) for f, s in zip(fits, memory.sigmas)])
+    mean, cov = mixture(fits, memory.weights(log_z))
+    return _pose_of(mean, cov, obj, img, k, frame, method + "+tilt regimes"), log_z
 
 
 class CameraSolver:
@@ -375,6 +484,19 @@ class CameraSolver:
         self.conf = conf
         self.levels = list(pack.levels)
         self.tile_px = int(pack.tile_px)
+        self.tilt = TiltMemory(tuple(conf.free_tilt_sigmas_deg))
+        self._pending: Optional[tuple[str, np.ndarray]] = None  # (frame, log-evidence)
+
+    def new_flight(self) -> None:
+        self.tilt.reset()
+        self._pending = None
+
+    def observe(self, name: str, ok: bool) -> None:
+        """A frame's outcome: the tilt regimes learn from its pose only when it is an `ok` fix
+        (a refused or inconsistent one may be a false match)."""
+        if self._pending is not None and self._pending[0] == name and ok:
+            self.tilt.learn(self._pending[1])
+        self._pending = None
 
     def correspondences(self, cand) -> tuple[np.ndarray, np.ndarray]:
         """The candidate's inliers as decoded-image pixels (N, 2; OpenCV convention) and map
@@ -401,11 +523,16 @@ class CameraSolver:
             cp = solve_unknown_focal(img, world, shot.size, lf)
             return (cp, "") if cp is not None else (
                 None, "focal length unknown and not told by this near-nadir view")
+        self._pending = None
         if frame.roll_deg is not None and frame.pitch_deg is not None:
             prior = AttitudePrior(frame.roll_deg, frame.pitch_deg, c.attitude_sigma_deg)
+            cp = solve(img, world, k, lf, c.pose_method, prior, c.pose_inflation)
+        elif c.pose_method == "homography":
+            cp = solve(img, world, k, lf, c.pose_method)
         else:
-            prior = AttitudePrior(0.0, 0.0, c.free_tilt_sigma_deg)
-        cp = solve(img, world, k, lf, c.pose_method, prior, c.pose_inflation)
+            cp, log_z = solve_regimes(img, world, k, lf, self.tilt, c.pose_inflation)
+            if cp is not None:
+                self._pending = (frame.name, log_z)
         return (cp, "") if cp is not None else (None, "the camera pose did not solve")
 
     def height_above_ground(self, cp: CameraPose, level: int) -> float:
