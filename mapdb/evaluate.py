@@ -5,7 +5,9 @@ runs anywhere the fixes and the flight are.
 
 Definitions (He et al., AerialVL, as used by the paper's Tables I-III):
 - a frame's error is the geodesic distance (WGS84) between its fix and its ground truth;
-- success: error < SUCCESS_M (25 m); drift: error > DRIFT_M (50 m);
+- success: error < SUCCESS_M (25 m); drift: error > DRIFT_M (50 m); silent drift: a drift whose
+  true position lies outside the fix's own 99 % ellipse (or that carries no covariance): wrong
+  without saying so;
 - the paper's success rate and mean localization error (MLE) are computed *within the non-drift
   frames*, i.e. frames with a fix and error <= 50 m: `sr_paper` = successes / non-drift frames,
   `mle_paper_m` = mean error of the non-drift frames. Both ignore frames without a fix and drift,
@@ -41,6 +43,7 @@ _FLOAT_COLS = ("lat", "lon", "x", "y", "yaw_deg", "score", "ms_total", "alt_m", 
                "pitch_deg", "ground_lat", "ground_lon", "sigma_e_m", "sigma_n_m", "cov_en_m2",
                "confidence")
 CHI2_95_2D = 5.991  # a 2-D Gaussian's 95 % ellipse: Mahalanobis d^2 below this
+CHI2_99_2D = 9.210  # ... its 99 % ellipse
 _INT_COLS = ("inliers", "tile")
 
 PathLike = Union[str, Path]
@@ -315,6 +318,20 @@ def calibration(per_frame: list[dict], bins: int = 10) -> Optional[dict]:
     return out
 
 
+def silent_drift(p: dict) -> bool:
+    """A drift (error > DRIFT_M) whose truth lies outside the fix's own 99 % ellipse, or that
+    carries no covariance: a fix wrong without saying so."""
+    if p.get("error_m") is None or p["error_m"] <= DRIFT_M:
+        return False
+    if p.get("cov_en") is None or p.get("err_en") is None:
+        return True
+    e, c = np.asarray(p["err_en"], float), np.asarray(p["cov_en"], float)
+    try:
+        return bool(float(e @ np.linalg.solve(c, e)) > CHI2_99_2D)
+    except np.linalg.LinAlgError:
+        return True
+
+
 def reliability(pred: Sequence[float], correct: Sequence[bool], bins: int = 10) -> list[dict]:
     """Binned predicted probability vs observed frequency: [{lo, hi, n, predicted, observed}]
     for the non-empty bins."""
@@ -332,7 +349,7 @@ def reliability(pred: Sequence[float], correct: Sequence[bool], bins: int = 10) 
 def metrics(per_frame: list[dict], fixes: Optional[list[dict]] = None) -> dict:
     """Metrics of `frame_errors` records (see the module docstring for the definitions).
 
-    Keys: n_frames, n_fixed, n_nofix, n_missing, n_drift, n_success, sr_all, sr_paper,
+    Keys: n_frames, n_fixed, n_nofix, n_missing, n_drift, n_silent, n_success, sr_all, sr_paper,
     mle_paper_m, mean_m, median_m, p90_m, recall {"5": .., "10": .., "25": .., "50": ..},
     ms_mean, fps, ms_stages, and retrieval_recall {"1": .., ...} when true tiles are known.
     Timings come from `fixes` when given (every processed frame), else from the records.
@@ -351,6 +368,7 @@ def metrics(per_frame: list[dict], fixes: Optional[list[dict]] = None) -> dict:
         n_nofix=int(n - len(errs)),
         n_missing=sum(p.get("status") == "missing" for p in per_frame),
         n_drift=int((errs > DRIFT_M).sum()),
+        n_silent=sum(silent_drift(p) for p in per_frame),
         n_success=n_success,
         sr_all=_ratio(n_success, n),
         sr_paper=_ratio(n_success, len(nondrift)),

@@ -211,3 +211,17 @@ def test_module_never_imports_models():
             "bad = {'torch', 'faiss', 'h5py'} & set(sys.modules); "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_silent_drift_is_a_drift_outside_its_own_ellipse():
+    from mapdb.evaluate import metrics, silent_drift
+
+    wide = {"error_m": 80.0, "err_en": (80.0, 0.0), "cov_en": ((40.0 ** 2, 0), (0, 40.0 ** 2))}
+    tight = {"error_m": 80.0, "err_en": (80.0, 0.0), "cov_en": ((5.0 ** 2, 0), (0, 5.0 ** 2))}
+    bare = {"error_m": 80.0}
+    near = {"error_m": 10.0, "err_en": (10.0, 0.0), "cov_en": ((1.0, 0), (0, 1.0))}
+    assert not silent_drift(wide)  # 2 sigma off: it said so
+    assert silent_drift(tight) and silent_drift(bare)
+    assert not silent_drift(near)  # not a drift at all, however overconfident
+    m = metrics([wide, tight, bare, near, {"error_m": None}])
+    assert m["n_drift"] == 3 and m["n_silent"] == 2

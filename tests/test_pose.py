@@ -143,14 +143,16 @@ def _errors(flight, solve):
 KAPPA = 6.1  # the query's residual inflation: a single frame's tilt is then uncertain by degrees
 
 
-@pytest.mark.parametrize("tilt_max, regime", [(10.0, 10.0), (0.5, 1.0)])
+@pytest.mark.parametrize("tilt_max, regime", [(10.0, 10.0), (0.5, 3.0)])
 def test_tilt_regimes_learn_the_flight(tilt_max, regime):
     """Without a logged attitude the flight's fixes pick its tilt regime: a banking fixed wing
-    ends with the wide prior (and beats the old single 3-degree nadir prior), a gimbal flight
-    with the tight one (and is no worse)."""
+    ends with the wide prior (and beats the single 3-degree nadir prior), a gimbal flight with
+    the nadir one (and is no worse)."""
+    from mapdb.query.conf import QueryConf
+
     rng = np.random.default_rng(7 + int(tilt_max))
     flight = _flight(rng, tilt_max)
-    memory = pose.TiltMemory((1.0, 3.0, 10.0))
+    memory = pose.TiltMemory(QueryConf().free_tilt_sigmas_deg)
 
     def regimes(img, world, k, frame):
         p, log_z = pose.solve_regimes(img, world, k, frame, memory, KAPPA)
@@ -195,14 +197,14 @@ def test_the_solver_learns_only_from_ok_fixes():
     from mapdb.query.conf import QueryConf
 
     solver = pose.CameraSolver(SimpleNamespace(levels=[0.5], tile_px=512), None, QueryConf())
-    solver._pending = ("a.jpg", np.array([0.0, -3.0, -3.0]))
+    solver._pending = ("a.jpg", np.array([0.0, -3.0]))
     solver.observe("a.jpg", ok=False)  # refused or inconsistent: maybe a false match
-    assert solver.tilt.belief()[1.0] == pytest.approx(1 / 3)
-    solver._pending = ("b.jpg", np.array([0.0, -3.0, -3.0]))
+    assert solver.tilt.belief()[3.0] == pytest.approx(1 / 2)
+    solver._pending = ("b.jpg", np.array([0.0, -3.0]))
     solver.observe("c.jpg", ok=True)  # a resumed row of another frame
-    assert solver.tilt.belief()[1.0] == pytest.approx(1 / 3)
-    solver._pending = ("d.jpg", np.array([0.0, -3.0, -3.0]))
+    assert solver.tilt.belief()[3.0] == pytest.approx(1 / 2)
+    solver._pending = ("d.jpg", np.array([0.0, -3.0]))
     solver.observe("d.jpg", ok=True)
-    assert solver.tilt.belief()[1.0] > 0.9
+    assert solver.tilt.belief()[3.0] > 0.9
     solver.new_flight()
-    assert solver.tilt.belief()[1.0] == pytest.approx(1 / 3)
+    assert solver.tilt.belief()[3.0] == pytest.approx(1 / 2)

@@ -575,13 +575,15 @@ def _track_section(b: dict) -> list[str]:
     d, i = b["methods"].get("mapdb default (track)"), b["methods"].get("mapdb full (top-k)")
     if not d or not i:
         return []
-    out = ["Track (default) vs `--independent`: SR_all and false fixes (ok fixes > 50 m off):",
-           "", "| flight | default SR_all | default false | independent SR_all | "
-           "independent false |", "|---|---|---|---|---|"]
+    out = ["Track (default) vs `--independent`: SR_all and false fixes (ok fixes > 50 m off; "
+           "silent: of those, the ones whose truth lies outside their own 99 % ellipse):",
+           "", "| flight | default SR_all | default false (silent) | independent SR_all | "
+           "independent false (silent) |", "|---|---|---|---|---|"]
     for col, m in d["per_flight"].items():
         mi = i["per_flight"].get(col, {})
-        out.append(f"| {col} | {_m(m.get('sr_all'))} | {m.get('n_drift', '-')} | "
-                   f"{_m(mi.get('sr_all'))} | {mi.get('n_drift', '-')} |")
+        out.append(f"| {col} | {_m(m.get('sr_all'))} | {m.get('n_drift', '-')} "
+                   f"({m.get('n_silent', '-')}) | {_m(mi.get('sr_all'))} | "
+                   f"{mi.get('n_drift', '-')} ({mi.get('n_silent', '-')}) |")
     return out + [""]
 
 

@@ -18,9 +18,14 @@ What is fitted:
 - The frames are rendered from a world displaced by a smooth 1 m RMS warp (DATE_WARP): the
   sample maps of two seasons are co-registered exactly, real maps of two dates are not (LEVIR-CD
   within ~2 px), and that disagreement is exactly what a pose misreads as tilt.
-- With kappa set, the 95 % position ellipses are checked: the fraction of fixes whose true
-  position lies inside (Mahalanobis d^2 < 5.991), with a logged attitude (noise 1 deg, trusted
-  at 1 deg) and without one (nadir prior).
+- `pose_floor_m`: the warp also *moves* the map under a frame (a local displacement of up to a
+  metre that no residual shows); the floor f is the smallest (in 0.1 m steps) for which the 95 %
+  ellipses of cov + f^2 I hold 95 % of the camera positions, pooled over the flights with a
+  logged attitude (1 deg noise, trusted at 1 deg) and without one.
+- Tilt regimes (`free_tilt_sigmas_deg`): flights without a logged attitude that bank like a fixed
+  wing (up to 10 deg) or hold nadir like a gimbal (up to 1 deg), both seasons: the median
+  position error with the regimes against the single 3-degree nadir prior of before, and the
+  regime each flight settled on. Reported, not fitted.
 """
 
 from __future__ import annotations
@@ -46,7 +51,7 @@ DATE_WARP = {"warp_m": 1.0, "warp_wavelength_m": 400.0}
 
 def flights(frames: int) -> list[dict]:
     """Simulated flights over the sample maps: (pack season, frame season) both ways, three
-    altitude bands, tilt up to 4 deg."""
+    altitude bands, tilt up to 4 deg; and the tilt-regime flights (up to 10 deg and 1 deg)."""
     out = []
     for i, (alt, seed) in enumerate([((80.0, 120.0), 11), ((120.0, 180.0), 12),
                                      ((160.0, 240.0), 13)]):
@@ -55,6 +60,14 @@ def flights(frames: int) -> list[dict]:
                             sim=dict(pattern="random", n_frames=frames, alt_m=alt, hfov_deg=60.0,
                                      size=(640, 480), seed=seed + 10 * (pack == "autumn"),
                                      tilt_deg=4.0, attitude_noise_deg=1.0, **DATE_WARP)))
+    for tilt, seed in ((10.0, 41), (1.0, 42)):
+        for pack, world in (("summer", "autumn"), ("autumn", "summer")):
+            out.append(dict(pack=pack, world=world, regime=tilt,
+                            name=f"tilt{int(tilt)}-{world}",
+                            sim=dict(pattern="random", n_frames=frames, alt_m=(90.0, 200.0),
+                                     hfov_deg=60.0, size=(640, 480),
+                                     seed=seed + 10 * (pack == "autumn"), tilt_deg=tilt,
+                                     attitude_noise_deg=1.0, **DATE_WARP)))
     return out
 
 
@@ -119,23 +132,38 @@ def collect(pack: Path, csv_path: Path, conf: dict, with_attitude: bool) -> list
                         droll=cp.roll_deg - float(t["true_roll_deg"]),
                         dpitch=cp.pitch_deg - float(t["true_pitch_deg"]),
                         sroll=math.sqrt(cp.cov_tilt[0, 0]), spitch=math.sqrt(cp.cov_tilt[1, 1]),
-                        alt=float(t["alt_agl_m"]), inliers=fix.inliers))
+                        alt=float(t["alt_agl_m"]), inliers=fix.inliers,
+                        belief=loc.solver.tilt.belief()))
     return out
 
 
-def coverage(rows: list[dict]) -> dict:
-    d2 = []
+def d2_of(rows: list[dict], floor: float = 0.0) -> np.ndarray:
+    """Mahalanobis d^2 of each true position under its fix's covariance + floor^2 I."""
+    out = []
     for r in rows:
-        e, c = np.array(r["err"]), np.array(r["cov"])
+        e, c = np.array(r["err"]), np.array(r["cov"]) + floor ** 2 * np.eye(2)
         try:
-            d2.append(float(e @ np.linalg.solve(c, e)))
+            out.append(float(e @ np.linalg.solve(c, e)))
         except np.linalg.LinAlgError:
             continue
-    d2 = np.array(d2)
+    return np.array(out)
+
+
+def coverage(rows: list[dict], floor: float = 0.0) -> dict:
+    d2 = d2_of(rows, floor)
     err = np.array([math.hypot(*r["err"]) for r in rows])
     return dict(n=len(rows), inside_95=float(np.mean(d2 < CHI2_95_2D)) if len(d2) else None,
                 median_error_m=float(np.median(err)) if len(err) else None,
                 p90_error_m=float(np.percentile(err, 90)) if len(err) else None)
+
+
+def fit_floor(rows: list[dict], target: float = 0.95, step: float = 0.1,
+              top: float = 10.0) -> float:
+    """The smallest floor (metres, `step`s) whose ellipses hold `target` of the positions."""
+    for f in np.arange(0.0, top + step / 2, step):
+        if np.mean(d2_of(rows, float(f)) < CHI2_95_2D) >= target:
+            return round(float(f), 2)
+    return top
 
 
 def main(argv=None) -> dict:
@@ -152,10 +180,11 @@ def main(argv=None) -> dict:
     args.workdir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     packs, runs = ensure(args.workdir, args.frames)
+    base = [(f, c) for f, c in runs if "regime" not in f]
     # 1. kappa from poses without any attitude prior
-    free = {"pose_inflation": 1.0, "free_tilt_sigmas_deg": [90.0]}
+    free = {"pose_inflation": 1.0, "free_tilt_sigmas_deg": [90.0], "pose_floor_m": 0.0}
     d2 = []
-    for f, csv_path in runs:
+    for f, csv_path in base:
         for r in collect(packs[f["pack"]], csv_path, free, with_attitude=False):
             d2.append((r["droll"] / r["sroll"]) ** 2 + (r["dpitch"] / r["spitch"]) ** 2)
     d2 = np.array(d2)
@@ -164,16 +193,40 @@ def main(argv=None) -> dict:
     kappa_median = float(np.sqrt(np.median(d2) / 1.386))  # chi-square(2) median, for reference
     print(f"kappa = {kappa:.2f} (median-based {kappa_median:.2f}) from {len(d2)} poses",
           file=sys.stderr)
-    # 2. position ellipses with kappa, with and without a logged attitude
-    conf = {"pose_inflation": max(1.0, round(kappa, 1))}
+    # 2. the floor, from the position ellipses with kappa, with and without a logged attitude
+    conf = {"pose_inflation": max(1.0, round(kappa, 1)), "pose_floor_m": 0.0}
     report = {"kappa": kappa, "kappa_median": kappa_median,
               "pose_inflation": conf["pose_inflation"], "n_poses": len(d2)}
+    groups = {}
     for label, att in (("logged attitude (1 deg noise)", True), ("no attitude", False)):
-        rows = []
-        for f, csv_path in runs:
-            rows += collect(packs[f["pack"]], csv_path, conf, with_attitude=att)
-        report[label] = coverage(rows)
+        groups[label] = []
+        for f, csv_path in base:
+            groups[label] += collect(packs[f["pack"]], csv_path, conf, with_attitude=att)
+    floor = fit_floor(groups["logged attitude (1 deg noise)"] + groups["no attitude"])
+    report["pose_floor_m"] = floor
+    pooled = groups["logged attitude (1 deg noise)"] + groups["no attitude"]
+    report["inside_95_by_floor"] = {f"{f:.1f}": coverage(pooled, f)["inside_95"]
+                                    for f in (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)}
+    print(f"pose_floor_m = {floor}", file=sys.stderr)
+    for label, rows in groups.items():
+        report[label] = {**coverage(rows, floor), "inside_95_without_floor":
+                         coverage(rows)["inside_95"]}
         print(f"{label}: {report[label]}", file=sys.stderr)
+    # 3. tilt regimes against the single nadir prior, on flights without a logged attitude
+    regimes = {}
+    for f, csv_path in runs:
+        if "regime" not in f:
+            continue
+        row = {}
+        for label, extra in (("regimes", {}), ("nadir 3 deg only", {"free_tilt_sigmas_deg": [3.0]})):
+            loc_conf = {**conf, "pose_floor_m": floor, **extra}
+            rows = collect(packs[f["pack"]], csv_path, loc_conf, with_attitude=False)
+            row[label] = coverage(rows, floor)
+            if label == "regimes" and rows:
+                row["belief"] = rows[-1].get("belief")
+        regimes[f["name"]] = row
+        print(f"{f['name']}: {row}", file=sys.stderr)
+    report["tilt regimes (no attitude)"] = regimes
     report["seconds"] = round(time.perf_counter() - t0, 1)
     report["command"] = "python tools/calibrate_pose.py " + " ".join(argv or sys.argv[1:])
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -68,12 +68,15 @@ class QueryConf(Conf):
                                        "autopilot), degrees: how much the pose trusts it",
                                        min=0, min_open=True)
     free_tilt_sigmas_deg: tuple[float, ...] = option(
-        (1.0, 3.0, 10.0), "without a logged attitude: the tilt regimes a flight may fly in "
-        "(1-sigma from nadir, degrees: gimbal, multirotor, fixed wing); its fixes' evidence picks "
-        "among them", min=0, min_open=True, max=60)
+        (3.0, 10.0), "without a logged attitude: the tilt regimes a flight may fly in "
+        "(1-sigma from nadir, degrees: stabilised or multirotor; fixed wing); its fixes' evidence "
+        "picks among them", min=0, min_open=True, max=90)
     pose_inflation: float = option(6.1, "reprojection residuals are worth this much less than "
                                    "independent ones (correlated matching errors); calibrated",
                                    min=1)
+    pose_floor_m: float = option(1.7, "1-sigma, metres, added east and north to every fix's "
+                                 "covariance: where the map itself is off (a displacement the "
+                                 "matches cannot show); calibrated", min=0, max=1000)
     max_alt_err: float = option(0.3, "refuse a fix whose camera height differs from the logged "
                                 "altitude by more than this fraction", min=0, min_open=True)
     max_tilt_err_deg: float = option(10.0, "refuse a fix whose camera tilt differs from the logged "

@@ -575,8 +575,9 @@ class CameraSolver:
         fix.alt_m, fix.yaw_deg = round(height, 2), round(cp.yaw_deg, 2)
         fix.roll_deg, fix.pitch_deg = round(cp.roll_deg, 2), round(cp.pitch_deg, 2)
         fix.position = Position.CAMERA
-        fix.sigma_e_m, fix.sigma_n_m = (float(np.sqrt(cp.cov_en[i, i])) for i in (0, 1))
-        fix.cov_en_m2 = float(cp.cov_en[0, 1])
+        cov = cp.cov_en + self.conf.pose_floor_m ** 2 * np.eye(2)
+        fix.sigma_e_m, fix.sigma_n_m = (float(np.sqrt(cov[i, i])) for i in (0, 1))
+        fix.cov_en_m2 = float(cov[0, 1])
         problem = self.implausible(shot.frame, cp, height)
         if problem:
             fix.status, fix.message = Status.IMPLAUSIBLE, problem
