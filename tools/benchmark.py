@@ -16,8 +16,9 @@ absent is skipped with a message):
   was built from: the matching difficulty without the date gap (compare column by column).
 
 Methods are query conf overrides inside mapdb's own retrieval pipeline (see METHODS). Every frame is
-scored with `mapdb.evaluate`; tables come from `mapdb.evaluate.markdown_table`. Packs, flights and
-fixes are cached in --workdir and reused when their inputs and settings are unchanged.
+scored with `mapdb.evaluate`; tables come from `mapdb.evaluate.markdown_table`. Packs and rendered
+flights are cached in --workdir (keyed by their inputs, settings and the code that makes them);
+fixes are recomputed every run.
 """
 
 from __future__ import annotations
