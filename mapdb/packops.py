@@ -7,7 +7,7 @@ per-tile column (N rows, schemas/pack-layout.md) and is copied row-selected with
 dtype, chunks, filters and attributes, so a per-tile dataset added by a later schema is carried
 without a change here. Only three are rewritten: `/imagery/jpeg` and `/imagery/jpeg_offset`
 (the selected tiles' JPEG files back to back) and, when `subset --levels` drops levels,
-`/tiles/level` (indexes into the new `levels`). h5py is used directly here, beside pack.py,
+`/tiles/level` (indexes into the new `levels`). h5py is used directly here, beside mapdb/store/,
 because the copy works dataset by dataset rather than through the writer's fixed batch keys.
 
 A merge checks every shard's datasets against that shard's manifest checksums while it reads

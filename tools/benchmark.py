@@ -234,7 +234,7 @@ def _key(obj) -> str:
 
 # mapdb sources whose code decides a pack's or a rendered flight's bytes: a cached artefact made by
 # other code is rebuilt, so a report never mixes packs of an older extractor with newer queries.
-PACK_CODE = ("build.py", "tiling.py", "extract.py", "pack.py", "index.py", "geo.py", "models")
+PACK_CODE = ("build.py", "tiling.py", "extract.py", "pack.py", "store", "index.py", "geo.py", "models")
 FLIGHT_CODE = ("simulate.py", "flight", "geo.py")
 
 
