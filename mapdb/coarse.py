@@ -67,9 +67,10 @@ def conv4d(x: torch.Tensor, weight: torch.Tensor,
     x (B, Cin, ha, wa, hb, wb), weight (Cout, Cin, k, k, k, k), bias (Cout,) or None
     -> (B, Cout, ha, wa, hb, wb). The 4D kernel is split into lower-dimensional convolutions
     whose results are summed with shifts; which split is fastest on CPU depends on the layer
-    (tools/bench_sascm.py measures them): a 2D conv over B's dims producing k*k*Cout channels
-    when that is small (the last layer, Cout=1); k 3D convs over (wa, hb, wb) when Cin < Cout
-    (the first layer); else one 3D conv producing k*Cout channels.
+    (tools/bench_sascm.py measures them): a 2D conv over B's dims taking A's k*k shifted maps
+    as k*k*Cin input channels when that is small (the first layer, Cin=1); a 2D conv over B's
+    dims producing k*k*Cout channels when that is small (the last layer, Cout=1); k 3D convs
+    over (wa, hb, wb) when Cin < Cout; else one 3D conv producing k*Cout channels.
     """
     if x.dim() != 6 or weight.dim() != 6 or x.shape[1] != weight.shape[1]:
         raise InputError(f"conv4d needs x (B,Cin,ha,wa,hb,wb) and weight (Cout,Cin,k,k,k,k), got "
@@ -77,6 +78,19 @@ def conv4d(x: torch.Tensor, weight: torch.Tensor,
     k = weight.shape[2]
     if tuple(weight.shape[2:]) != (k,) * 4 or k % 2 == 0:
         raise InputError(f"conv4d needs an odd cubic kernel (k,k,k,k), got {tuple(weight.shape)}")
+    if not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)):
+        # Inference: an input channel that is zero everywhere adds exactly nothing, so drop it.
+        # The trained head's ReLUs leave most channels dead on real maps (8-9 of 16 after the
+        # first layer, 13 of 16 after the second: benchmarks/training.md), which halves the
+        # middle layer's work. Not under autograd: a zero input still has a gradient.
+        live = x.ne(0).transpose(0, 1).reshape(x.shape[1], -1).any(dim=1)
+        if not bool(live.all()):
+            if not bool(live.any()):
+                out = x.new_zeros((x.shape[0], weight.shape[0]) + tuple(x.shape[2:]))
+                return out if bias is None else out + bias.view(1, -1, 1, 1, 1, 1)
+            x, weight = x[:, live], weight[:, live]
+    if weight.shape[1] * k * k <= 16:
+        return _conv4d_taps2d(x, weight, bias)
     if weight.shape[0] * k * k <= 32:
         return _conv4d_stacked2d(x, weight, bias)
     if weight.shape[1] < weight.shape[0]:
@@ -130,6 +144,25 @@ def _conv4d_stacked3d(x: torch.Tensor, weight: torch.Tensor,
         if a != p:
             _shift_add(out, y[:, :, a], (1,), (a - p,))
     return out.transpose(1, 2).contiguous()
+
+
+def _conv4d_taps2d(x: torch.Tensor, weight: torch.Tensor,
+                   bias: Optional[torch.Tensor], rows: int = 4) -> torch.Tensor:
+    # out[i, j] = conv2d over B's dims of the k*k shifted A maps x[i + a - p, j + c - p] stacked
+    # as input channels: one GEMM-shaped conv2d (K = k^4 Cin) instead of convs with Cin=1 (~3x
+    # faster for the first layer). Done `rows` A rows at a time: the stack is k*k x the input.
+    b, ci, ha, wa, hb, wb = x.shape
+    co, k = weight.shape[0], weight.shape[2]
+    p = k // 2
+    xp = F.pad(x, (0, 0, 0, 0, p, p, p, p))  # zero rows/cols around A's dims
+    ws = weight.permute(0, 2, 3, 1, 4, 5).reshape(co, k * k * ci, k, k)  # channels (a, c, ci)
+    parts = []
+    for r0 in range(0, ha, rows):
+        r1 = min(ha, r0 + rows)
+        u = xp[:, :, r0:r1 + 2 * p].unfold(2, k, 1).unfold(3, k, 1)  # (B,Cin,r,wa,hb,wb,k,k)
+        u = u.permute(0, 2, 3, 6, 7, 1, 4, 5).reshape(b * (r1 - r0) * wa, k * k * ci, hb, wb)
+        parts.append(F.conv2d(u, ws, bias, padding=p).view(b, r1 - r0, wa, co, hb, wb))
+    return torch.cat(parts, dim=1).permute(0, 3, 1, 2, 4, 5).contiguous()
 
 
 def _conv4d_stacked2d(x: torch.Tensor, weight: torch.Tensor,

@@ -118,3 +118,25 @@ def test_build_opts_reach_every_pack_build_and_its_cache_key(bench, tmp_path):
     for bad, why in (("[1]", "JSON object"), ("{", "not JSON"), ('{"dense": 1}', "unknown key")):
         with pytest.raises(SystemExit, match=why):
             bench.with_build_opts(benches, bad, error)
+
+
+def test_training_methods_and_flight_selection(bench, tmp_path, monkeypatch):
+    # #11's rows: the shipped trained head, and a fine-tuned XFeat run only when its file exists
+    head = bench.METHODS["mapdb full + trained SASCM"][1]["head"]
+    assert Path(head).is_file() and bench.resolve_methods("trained-sascm,fine-tuned") == [
+        "mapdb full + trained SASCM", "mapdb full + fine-tuned XFeat"]
+    fine = "mapdb full + fine-tuned XFeat"
+    monkeypatch.setitem(bench.METHODS, fine, ("fine-tuned", {"fine_weights": str(tmp_path / "f.pt")}))
+    assert "absent" in bench.method_available(fine, "cpu")
+    (tmp_path / "f.pt").write_bytes(b"")
+    assert bench.method_available(fine, "cpu") is None
+
+    def error(msg):
+        raise SystemExit(msg)
+
+    benches = bench.default_benchmarks(tmp_path, 4)
+    out = bench.select_flights(benches, "test_4, 2012,2014", error)
+    assert {b.name: [f.name for f in b.flights] for b in out} == {
+        "levir-austin": ["test_4"], "naip-northdakota": ["2012", "2014"]}
+    with pytest.raises(SystemExit, match="no selected benchmark"):
+        bench.select_flights(benches, "nope", error)

@@ -48,7 +48,7 @@ CONV_CASES = [((4, 5, 3, 6), 1, 1, 3), ((3, 4, 5, 4), 2, 4, 3), ((5, 3, 4, 4), 3
 
 
 @pytest.mark.parametrize("impl", ["conv4d", "_conv4d_stacked2d", "_conv4d_stacked3d",
-                                  "_conv4d_conv3d_loop"])
+                                  "_conv4d_conv3d_loop", "_conv4d_taps2d"])
 @pytest.mark.parametrize("shape,cin,cout,k", CONV_CASES)
 def test_conv4d_equals_naive(shape, cin, cout, k, impl):
     g = torch.Generator().manual_seed(3)
@@ -61,6 +61,40 @@ def test_conv4d_equals_naive(shape, cin, cout, k, impl):
     assert out.shape == ref.shape
     assert torch.allclose(out, ref, atol=1e-5, rtol=1e-5)
     assert torch.allclose(fn(x, w, None), ref - b.view(1, -1, 1, 1, 1, 1), atol=1e-5)
+
+
+@pytest.mark.parametrize("rows", [1, 2, 4])
+def test_conv4d_taps2d_row_chunks_and_gradient(rows):
+    # the first-layer path runs A rows in chunks: every chunking gives the same output, and
+    # gradients reach the input and the weights (training runs through it)
+    g = torch.Generator().manual_seed(5)
+    x = torch.rand(1, 1, 3, 2, 4, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    w = (torch.randn(2, 1, 3, 3, 3, 3, generator=g, dtype=torch.float64) * 0.1).requires_grad_()
+    b = torch.randn(2, generator=g, dtype=torch.float64)
+    out = coarse._conv4d_taps2d(x, w, b, rows=rows)
+    assert torch.allclose(out, coarse.conv4d_reference(x, w, b), atol=1e-10)
+    dy = torch.randn(out.shape, generator=g, dtype=torch.float64)
+    gx, gw = torch.autograd.grad((out * dy).sum(), (x, w))
+    rx, rw = torch.autograd.grad((coarse.conv4d_reference(x, w, b) * dy).sum(), (x, w))
+    assert torch.allclose(gx, rx, atol=1e-10) and torch.allclose(gw, rw, atol=1e-10)
+
+
+@pytest.mark.parametrize("dead", [(1,), (0, 2, 3), (0, 1, 2, 3)])
+def test_conv4d_skips_dead_channels_exactly(dead):
+    # inference drops input channels that are zero everywhere (the trained head's dead ReLUs):
+    # same output as the reference, also when every channel is dead (bias only); under autograd
+    # nothing is dropped and the dead channels still get their gradient
+    g = torch.Generator().manual_seed(7)
+    x = torch.rand(2, 4, 3, 4, 5, 3, generator=g)
+    x[:, list(dead)] = 0
+    w = torch.randn(16, 4, 3, 3, 3, 3, generator=g) * 0.1
+    b = torch.randn(16, generator=g)
+    ref = coarse.conv4d_reference(x.double(), w.double(), b.double()).float()
+    with torch.no_grad():
+        assert torch.allclose(coarse.conv4d(x, w, b), ref, atol=1e-5, rtol=1e-5)
+    xg = x.clone().requires_grad_()
+    coarse.conv4d(xg, w, b).sum().backward()
+    assert (xg.grad[:, list(dead)] != 0).any()
 
 
 def test_conv4d_rejects_even_kernel():
@@ -205,3 +239,26 @@ def test_chamfer_similarity_prefers_the_tile_that_contains_the_frame():
     assert sim.shape == (2,)
     assert sim[1] == pytest.approx(1.0, abs=1e-5) and sim[0] < 0.9
     assert coarse.chamfer_similarity(frame[:0], torch.stack([tile])).tolist() == [0.0]
+
+
+def test_shipped_head_fast_path_equals_naive_4d_conv():
+    # the trained head as the query runs it (no grad: dead channels skipped, per-layer conv4d
+    # splits) gives the naive 4D convolution's filtered tensor
+    from mapdb.models import sascm
+
+    head = sascm.load()
+    g = torch.Generator().manual_seed(11)
+    s = coarse.soft_mnn(coarse.correlation_4d(torch.randn(1, 64, 5, 6, generator=g),
+                                              torch.randn(1, 64, 7, 6, generator=g)))
+
+    def naive(x):
+        for layer in head.layers:
+            x = torch.relu(coarse.conv4d_reference(x.double(), layer.weight.double(),
+                                                   layer.bias.double()).float())
+        return x
+
+    with torch.no_grad():
+        fast = coarse.symmetric_filter(head, s)
+        ref = naive(s.unsqueeze(1)) + coarse.transpose_4d(naive(coarse.transpose_4d(
+            s.unsqueeze(1))))
+    assert torch.allclose(fast, ref.squeeze(1), atol=1e-5, rtol=1e-5)

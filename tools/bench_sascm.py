@@ -11,6 +11,13 @@ Per grid (frame and tile maps both g x g cells, C channels) it prints the best-o
   coarse_match   the whole training-free coarse_match (incl. center_region)
 and, per 4D conv layer shape (1->16, 16->16, 16->1), every implementation below. Every
 implementation is first checked against `naive` on a small input.
+
+    python tools/bench_sascm.py --pairs CACHE/pairs-KEY.npz --threads 1
+
+times instead the whole coarse_match with the shipped trained head on the real frame/tile
+features of a `mapdb train sascm` pair cache (per pair: median and best, seconds). Random maps
+understate the shipped head's speed: on real maps most of its ReLU channels are dead, and conv4d
+skips them (benchmarks/training.md).
 """
 
 from __future__ import annotations
@@ -64,6 +71,7 @@ IMPLS: Dict[str, Callable] = {
     "mapdb": coarse.conv4d,  # what the library runs (picks one of the next three per layer)
     "stacked3d": coarse._conv4d_stacked3d,
     "stacked2d": coarse._conv4d_stacked2d,
+    "taps2d": coarse._conv4d_taps2d,
     "conv3d_loop": coarse._conv4d_conv3d_loop,
     "conv2d_loop": conv4d_conv2d_loop,
     "unfold_matmul": conv4d_unfold_matmul,
@@ -94,6 +102,24 @@ def check_impls(names: List[str]) -> None:
                 raise SystemExit(f"{n} differs from the naive 4D conv by {err:.2e}")
 
 
+def time_pairs(path: str, threads: int, limit: int) -> None:
+    import numpy as np
+
+    torch.set_num_threads(threads)
+    z = np.load(path)
+    head = sascm.load()  # the shipped, sha256-checked head
+    times = []
+    for p in range(min(limit, len(z["label"]))):
+        fa = torch.from_numpy(z["frames"][z["pair_frame"][p]].astype(np.float32)).permute(2, 0, 1)
+        fb = torch.from_numpy(z["tiles"][z["pair_tile"][p]].astype(np.float32)).permute(2, 0, 1)
+        t = time.perf_counter()
+        coarse.coarse_match(fa, fb, head=head)
+        times.append(time.perf_counter() - t)
+    print(f"torch {torch.__version__}, threads={threads}, {len(times)} pairs of "
+          f"{tuple(z['frames'].shape[1:3])} vs {tuple(z['tiles'].shape[1:3])} cells: coarse_match "
+          f"with the shipped head median {np.median(times):.3f} s, best {min(times):.3f} s")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--grids", default="16,24,32")
@@ -103,7 +129,12 @@ def main() -> None:
     ap.add_argument("--impls", default=",".join(IMPLS))
     ap.add_argument("--max-naive-grid", type=int, default=16,
                     help="skip naive and unfold_matmul above this grid (they take minutes)")
+    ap.add_argument("--pairs", default=None, help="a `mapdb train sascm` pair cache (.npz): "
+                    "time the shipped head on its real features instead")
+    ap.add_argument("--limit", type=int, default=48, help="--pairs: at most this many pairs")
     args = ap.parse_args()
+    if args.pairs:
+        return time_pairs(args.pairs, int(args.threads.split(",")[0]), args.limit)
     names = [n for n in args.impls.split(",") if n]
     unknown = sorted(set(names) - set(IMPLS))
     if unknown:

@@ -57,8 +57,17 @@ METHODS: dict[str, tuple[str, dict]] = {
     "mapdb full (top-k)": ("topk", IND),  # --independent: the paper's per-frame mode
     "mapdb default (track)": ("track", {}),  # mapdb query as shipped
     "mapdb full + LighterGlue": ("lighterglue", {"matcher": "lighterglue", **IND}),
+    # #11: the head `mapdb train sascm` shipped (mapdb/weights/sascm_head.md), else as top-k
+    "mapdb full + trained SASCM": ("trained-sascm",
+                                   {"head": str(REPO / "mapdb" / "weights" / "sascm_head.pt"), **IND}),
+    # #11: XFeat fine-tuned by `mapdb train fine`: $MAPDB_FINE_WEIGHTS (nothing ships yet)
+    "mapdb full + fine-tuned XFeat": ("fine-tuned",
+                                      {"fine_weights": os.environ.get("MAPDB_FINE_WEIGHTS", str(
+                                          REPO / "mapdb" / "weights" / "xfeat_finetuned.pt")),
+                                       **IND}),
 }
 OPTIONAL_METHODS = {"mapdb full + LighterGlue"}  # run only when their model loads
+FILE_METHODS = {"mapdb full + fine-tuned XFeat": "fine_weights"}  # run only when the file exists
 TRACK_METHODS = ("mapdb full (top-k)", "mapdb default (track)")  # the pose / track flights
 
 
@@ -361,6 +370,9 @@ def pose_errors(rows: list[dict], flight: Path) -> Optional[dict]:
 
 def method_available(name: str, device: str) -> Optional[str]:
     """None when the method can run here, else why not (optional models only)."""
+    if name in FILE_METHODS:
+        path = Path(METHODS[name][1][FILE_METHODS[name]])
+        return None if path.is_file() else f"{path} absent (set MAPDB_FINE_WEIGHTS)"
     if name not in OPTIONAL_METHODS:
         return None
     try:
@@ -684,6 +696,18 @@ def with_build_opts(benches: Sequence[Benchmark], text: str,
     return [dataclasses.replace(b, build={**b.build, **opts}) for b in benches]
 
 
+def select_flights(benches: Sequence[Benchmark], text: str,
+                   error: Callable[[str], None]) -> list[Benchmark]:
+    """--flights: keep only the flights (columns) of these names; benchmarks left with none go."""
+    want = {f.strip() for f in text.split(",") if f.strip()}
+    out = [dataclasses.replace(b, flights=tuple(f for f in b.flights if f.name in want))
+           for b in benches]
+    out = [b for b in out if b.flights]
+    if not out:
+        error(f"--flights: no selected benchmark has a flight named {', '.join(sorted(want))}")
+    return out
+
+
 def resolve_methods(text: Optional[str]) -> list[str]:
     """--methods: full names or aliases (comma separated, case-insensitive); None = all."""
     if not text:
@@ -753,6 +777,8 @@ def main(argv: Optional[list[str]] = None) -> dict:
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA, help="the shared data folder")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    ap.add_argument("--flights", default=None, help="comma-separated flight (column) names to "
+                    "run, e.g. test_4,2012,2014 (default every flight)")
     ap.add_argument("--build-opts", default=None, metavar="JSON",
                     help='mapdb.build.build keyword arguments for every pack, e.g. '
                          '\'{"dense_dtype": "int8"}\' or \'{"compact": true}\' (benchmarks/size.md)')
@@ -768,6 +794,8 @@ def main(argv: Optional[list[str]] = None) -> dict:
             ap.error(f"--benchmarks: unknown {', '.join(unknown)}; use "
                      + ", ".join(b.name for b in benches))
         benches = [b for b in benches if b.name in want]
+    if args.flights:  # e.g. the training's validation places only (benchmarks/training.md)
+        benches = select_flights(benches, args.flights, ap.error)
     if args.build_opts:
         benches = with_build_opts(benches, args.build_opts, ap.error)
     methods = resolve_methods(args.methods)
