@@ -80,9 +80,9 @@ def conv4d(x: torch.Tensor, weight: torch.Tensor,
         raise InputError(f"conv4d needs an odd cubic kernel (k,k,k,k), got {tuple(weight.shape)}")
     if not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)):
         # Inference: an input channel that is zero everywhere adds exactly nothing, so drop it.
-        # The trained head's ReLUs leave most channels dead on real maps (8-9 of 16 after the
-        # first layer, 13 of 16 after the second: benchmarks/training.md), which halves the
-        # middle layer's work. Not under autograd: a zero input still has a gradient.
+        # The trained head's ReLUs leave many channels dead on real maps (6-7 of 16 after the
+        # first layer, 13 of 16 after the second: benchmarks/training.md), which nearly halves
+        # the middle layer's work. Not under autograd: a zero input still has a gradient.
         live = x.ne(0).transpose(0, 1).reshape(x.shape[1], -1).any(dim=1)
         if not bool(live.all()):
             if not bool(live.any()):
