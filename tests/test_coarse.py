@@ -262,3 +262,14 @@ def test_shipped_head_fast_path_equals_naive_4d_conv():
         ref = naive(s.unsqueeze(1)) + coarse.transpose_4d(naive(coarse.transpose_4d(
             s.unsqueeze(1))))
     assert torch.allclose(fast, ref.squeeze(1), atol=1e-5, rtol=1e-5)
+
+
+def test_the_shipped_head_loads_by_its_registry_name():
+    # `--conf '{"head": "sascm_head"}'` (the model card's spelling) is the shipped, checked file
+    from mapdb.models import sascm
+    from mapdb.query.conf import QueryConf
+
+    c = QueryConf.from_dict({"head": "sascm_head"})
+    by_name, default = sascm.load(c.head), sascm.load()
+    for a, b in zip(by_name.state_dict().values(), default.state_dict().values()):
+        assert torch.equal(a, b)

@@ -75,6 +75,8 @@ def load(weights: Optional[Union[str, Path]] = None, pretrained: bool = True,
     random init with pretrained=False. The file holds a state dict, or {"conf", "state_dict"}."""
     conf = {**default_conf, **conf}
     state = None
+    if weights is not None and str(weights) == "sascm_head" and not Path(weights).is_file():
+        weights = None  # the registry's name for the shipped head (`--conf '{"head": ...}'`)
     if pretrained:
         # the shipped file is sha256-checked; a user's own head (any conf) is not
         path = weights_registry.find("sascm_head", Path(weights) if weights else None,
