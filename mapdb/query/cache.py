@@ -39,6 +39,9 @@ class LRU:
     def __len__(self) -> int:
         return len(self._d)
 
+    def keys(self) -> list:
+        return list(self._d)
+
     def __contains__(self, key: Hashable) -> bool:
         return key in self._d
 
@@ -123,3 +126,7 @@ class TileCache:
             return detect(t.array, t.mask, f)
 
         return self._fine.get((tile, f), make)
+
+    def fine_scales(self, tile: int) -> list[float]:
+        """The scales `tile`'s fine keypoints are cached at (without touching the LRU order)."""
+        return [f for (t, f) in self._fine.keys() if t == tile]

@@ -41,6 +41,9 @@ class QueryConf(Conf):
     fine_min_px: int = option(320, "upsample regions A/B until the frame's short side has this "
                               "many px", min=32, max=4096)
     fine_max_up: float = option(4.0, "... by at most this factor", min=1, max=16)
+    fine_reuse_up: float = option(0.5, "reuse the previous frame's (or a cached) fine scale up to "
+                                  "this many octaves finer than the ideal", min=0, max=4)
+    fine_reuse_down: float = option(0.25, "... or this many octaves coarser", min=0, max=4)
     fine_tile_max_kp: int = option(8192, "keypoints of an upsampled tile (fine top_k x f^2, "
                                    "capped)", min=1, max=65536)
     # verification policy

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Sequence, Union
 
 import cv2
 import numpy as np
@@ -34,17 +34,26 @@ class Match:
 
 
 def fine_factor(conf: QueryConf, image_short_px: float, image_gsd: float, prep_gsd: float,
-                prefer: Optional[float] = None) -> float:
+                prefer: Union[None, float, Sequence[float]] = None) -> float:
     """Upsampling of frame and tile regions for fine matching: so the frame's own short side
     (not the rotated canvas: 45 degrees would halve it) reaches `fine_min_px`, never finer than
-    the frame's own pixels, in quarter-octave steps so tile features serve many frames. `prefer`
-    (the scale the previous frame used) wins while the ideal stays within a quarter octave of it:
-    a flight's altitude drifts slowly, and each new scale recomputes every tile's features."""
+    the frame's own pixels, in quarter-octave steps so tile features serve many frames.
+
+    `prefer` (the scale the previous frame used, and those the likely tiles' features are cached
+    at) wins while the ideal is at most `fine_reuse_up` octaves below it or `fine_reuse_down`
+    above it, the nearest to the ideal first: a flight's altitude drifts and oscillates, and each
+    new scale recomputes every tile's features (270-410 ms a tile at 2x). Reusing a finer scale
+    than ideal costs only a larger frame region; a coarser one gives up frame pixels, so it is
+    held to a quarter octave."""
     short = image_short_px * image_gsd / prep_gsd
     cap = min(conf.fine_max_up, prep_gsd / image_gsd)
     f = min(cap, max(1.0, conf.fine_min_px / max(short, 1)))
-    if prefer is not None and 1.0 <= prefer <= cap and abs(math.log2(f / prefer)) <= 0.25:
-        return float(prefer)
+    if prefer is not None:
+        cands = [float(p) for p in ([prefer] if isinstance(prefer, (int, float)) else prefer)
+                 if p is not None and 1.0 <= p <= cap
+                 and -conf.fine_reuse_down <= math.log2(p / f) <= conf.fine_reuse_up]
+        if cands:
+            return min(cands, key=lambda p: abs(math.log2(p / f)))
     return float(2 ** (math.floor(4 * math.log2(max(f, 1.0)) + 1e-9) / 4))
 
 
@@ -175,7 +184,9 @@ class Verifier:
             top.xy = self.world(top.tile, top.center_px)
             top.score, top.factor = top.retrieval, hyp.factor
             return [top]
-        f = fine_factor(c, min(image.shape[:2]), image_gsd, prep.gsd, self.last_scale)
+        # the previous frame's scale, then those the top candidate's features are cached at
+        cached = self.tiles.fine_scales(cands[0].tile) if cands else []
+        f = fine_factor(c, min(image.shape[:2]), image_gsd, prep.gsd, [self.last_scale, *cached])
         self.last_scale = f
         with timer("fine"):
             prep_f = prep if f == 1 else prepare.prepare(image, image_gsd, prep.level, prep.gsd / f,
