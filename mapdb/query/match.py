@@ -15,7 +15,6 @@ from typing import Optional, Sequence, Union
 
 import cv2
 import numpy as np
-import torch
 
 from mapdb import fine, localize, sift
 from mapdb.query.conf import QueryConf
@@ -93,10 +92,8 @@ class Matcher:
             from mapdb.models.xfeat import load_state
 
             load_state(self.model, weights_mod.find("xfeat_finetuned", conf.fine_weights))
-        if self.model is not None and str(device) == "cpu":
-            # oneDNN's channels-last convolutions: ~40 % faster XFeat on CPU (same keypoints,
-            # descriptors within float rounding)
-            self.model = self.model.to(memory_format=torch.channels_last)
+        if self.model is not None and str(device) == "cpu":  # the matcher's own copy
+            self.model = fine.for_cpu_inference(self.model)
         self.glue = load_model("lighterglue", device=device) if self.kind == "lighterglue" else None
 
     def detect(self, image: np.ndarray, region: Optional[Box] = None,
