@@ -103,6 +103,31 @@ def test_mutual_nn_equals_the_full_matrix_definition():
     assert len(want) > 100 and np.array_equal(got, want)
 
 
+def test_mutual_nn_keeps_the_first_row_of_a_tied_column():
+    d0 = np.eye(4, dtype=np.float32)[[0, 0, 1]]  # rows 0 and 1 are the same descriptor
+    d1 = np.eye(4, dtype=np.float32)[[1, 0]]
+    assert fine.mutual_nn(d0, d1).tolist() == [[0, 1], [2, 0]]
+    assert fine.mutual_nn(torch.from_numpy(d0), torch.from_numpy(d1)).tolist() == [[0, 1], [2, 0]]
+
+
+def test_cpu_inference_model_gives_the_same_features(model):
+    import copy
+
+    img = texture(160, 224, seed=5)
+    fast = fine.for_cpu_inference(copy.deepcopy(model))
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
+    want, got = fine.detect(model, img), fine.detect(fast, img)
+    assert len(want["keypoints"]) > 100
+    # the same keypoints; ranks may swap where scores tie within float rounding
+    a = {tuple(k) for k in want["keypoints"]}
+    b = {tuple(k) for k in got["keypoints"]}
+    assert len(a & b) >= 0.99 * len(a)
+    order = {tuple(k): n for n, k in enumerate(got["keypoints"])}
+    common = [(n, order[tuple(k)]) for n, k in enumerate(want["keypoints"]) if tuple(k) in order]
+    d = [float(want["descriptors"][i] @ got["descriptors"][j]) for i, j in common]
+    assert min(d) > 0.999
+
+
 @pytest.mark.parametrize("size", [3, 5])
 def test_nms_max_filter_equals_max_pool(size):
     x = torch.rand(97, 130)

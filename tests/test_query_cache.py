@@ -67,3 +67,21 @@ def test_fine_scale_sticks_while_the_altitude_drifts():
     far = fine_factor(c, 480, 0.4, 0.5, prefer=f)  # twice as high: a new scale
     assert far != f and far == fine_factor(c, 480, 0.4, 0.5)
     assert fine_factor(c, 480, 0.45, 0.5, prefer=2.0) <= 0.5 / 0.45  # never finer than the frame
+
+
+def test_fine_scale_reuses_a_finer_cached_scale_but_not_a_much_coarser_one():
+    from mapdb.query.conf import QueryConf
+    from mapdb.query.match import fine_factor
+
+    c = QueryConf()
+    ideal = fine_factor(c, 480, 0.2, 0.5)  # 2 ** 0.5 (ideal 1.67)
+    # a scale cached half an octave above is reused; one more than that is not
+    assert fine_factor(c, 480, 0.2, 0.5, prefer=[None, 2.0]) == 2.0
+    assert fine_factor(c, 480, 0.2, 0.5, prefer=[2.5]) == ideal
+    # among several, the one nearest the ideal
+    assert fine_factor(c, 480, 0.2, 0.5, prefer=[2.0, 2 ** 0.75]) == 2 ** 0.75
+    # coarser than ideal: only within fine_reuse_down (a quarter octave)
+    assert fine_factor(c, 480, 0.2, 0.5, prefer=[1.5]) == 1.5
+    assert fine_factor(c, 480, 0.2, 0.5, prefer=[1.2]) == ideal
+    strict = QueryConf(fine_reuse_up=0.25)
+    assert fine_factor(strict, 480, 0.2, 0.5, prefer=[2.0]) == ideal
