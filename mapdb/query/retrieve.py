@@ -16,7 +16,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from mapdb import prepare
+from mapdb import fine, prepare
 from mapdb.query.cache import TileCache
 from mapdb.query.conf import QueryConf
 from mapdb.query.verify import Candidate
@@ -36,7 +36,8 @@ class Retriever:
     def __init__(self, pack, backbone, tiles: TileCache, conf: QueryConf,
                  device: str = "cpu") -> None:
         self.pack = pack
-        self.backbone = backbone
+        # the query's own copy, for inference only: folded BatchNorm, channels-last weights
+        self.backbone = fine.for_cpu_inference(backbone) if str(device) == "cpu" else backbone
         self.tiles = tiles
         self.conf = conf
         self.device = device
