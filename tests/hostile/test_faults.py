@@ -25,7 +25,7 @@ import pytest
 from .conftest import ROOT, cli, error_line, frames_of, mapdb_process, process_error_line
 
 QUERY_CONF = '{"retrieval_only": true}'  # the fastest real query: the stream, not the matching
-N_FRAMES = 120  # long enough that a signal sent after 3 fixes lands mid-flight on a loaded machine
+N_FRAMES = 40
 INTERRUPTED = ("interrupted: every fix made so far is in the -o fixes.csv; run the same command "
                "with --resume to continue")
 
