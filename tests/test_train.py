@@ -237,7 +237,13 @@ def test_query_loads_fine_weights_through_the_registry(tmp_path):
     torch.save(m.state_dict(), tmp_path / "fine.pt")
     matcher = Matcher(QueryConf.coerce({"fine_weights": tmp_path / "fine.pt"}))
     k = "block1.0.layer.0.weight"
-    assert torch.equal(matcher.model.state_dict()[k], m.state_dict()[k])
+    import copy
+
+    from mapdb import fine
+
+    # the matcher runs them with BatchNorm folded in (fine.for_cpu_inference)
+    want = fine.for_cpu_inference(copy.deepcopy(m)).state_dict()[k]
+    assert torch.equal(matcher.model.state_dict()[k], want)
     torch.save({"nope": torch.zeros(1)}, tmp_path / "bad.pt")
     from mapdb.errors import WeightsError
 
