@@ -148,11 +148,10 @@ def test_tilt_regimes_learn_the_flight(tilt_max, regime):
     """Without a logged attitude the flight's fixes pick its tilt regime: a banking fixed wing
     ends with the wide prior (and beats the single 3-degree nadir prior), a gimbal flight with
     the nadir one (and is no worse)."""
-    from mapdb.query.conf import QueryConf
 
     rng = np.random.default_rng(7 + int(tilt_max))
     flight = _flight(rng, tilt_max)
-    memory = pose.TiltMemory(QueryConf().free_tilt_sigmas_deg)
+    memory = pose.TiltMemory((3.0, 10.0))  # the regimes of a flight that may bank
 
     def regimes(img, world, k, frame):
         p, log_z = pose.solve_regimes(img, world, k, frame, memory, KAPPA)
@@ -196,7 +195,8 @@ def test_the_solver_learns_only_from_ok_fixes():
 
     from mapdb.query.conf import QueryConf
 
-    solver = pose.CameraSolver(SimpleNamespace(levels=[0.5], tile_px=512), None, QueryConf())
+    solver = pose.CameraSolver(SimpleNamespace(levels=[0.5], tile_px=512), None,
+                               QueryConf.from_dict({"free_tilt_sigmas_deg": [3, 10]}))
     solver._pending = ("a.jpg", np.array([0.0, -3.0]))
     solver.observe("a.jpg", ok=False)  # refused or inconsistent: maybe a false match
     assert solver.tilt.belief()[3.0] == pytest.approx(1 / 2)

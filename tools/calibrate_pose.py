@@ -22,10 +22,10 @@ What is fitted:
   metre that no residual shows); the floor f is the smallest (in 0.1 m steps) for which the 95 %
   ellipses of cov + f^2 I hold 95 % of the camera positions, pooled over the flights with a
   logged attitude (1 deg noise, trusted at 1 deg) and without one.
-- Tilt regimes (`free_tilt_sigmas_deg`): flights without a logged attitude that bank like a fixed
-  wing (up to 10 deg) or hold nadir like a gimbal (up to 1 deg), both seasons: the median
-  position error with the regimes against the single 3-degree nadir prior of before, and the
-  regime each flight settled on. Reported, not fitted.
+- Tilt regimes (`free_tilt_sigmas_deg` [3, 10], an option): flights without a logged attitude
+  that bank like a fixed wing (up to 10 deg) or hold nadir like a gimbal (up to 1 deg), both
+  seasons: the median position error with the regimes against the default single 3-degree nadir
+  prior, and the regime each flight settled on. Reported, not fitted.
 """
 
 from __future__ import annotations
@@ -218,11 +218,12 @@ def main(argv=None) -> dict:
         if "regime" not in f:
             continue
         row = {}
-        for label, extra in (("regimes", {}), ("nadir 3 deg only", {"free_tilt_sigmas_deg": [3.0]})):
+        for label, extra in (("regimes [3, 10]", {"free_tilt_sigmas_deg": [3.0, 10.0]}),
+                             ("nadir 3 deg only", {"free_tilt_sigmas_deg": [3.0]})):
             loc_conf = {**conf, "pose_floor_m": floor, **extra}
             rows = collect(packs[f["pack"]], csv_path, loc_conf, with_attitude=False)
             row[label] = coverage(rows, floor)
-            if label == "regimes" and rows:
+            if label.startswith("regimes") and rows:
                 row["belief"] = rows[-1].get("belief")
         regimes[f["name"]] = row
         print(f"{f['name']}: {row}", file=sys.stderr)

@@ -71,9 +71,10 @@ class QueryConf(Conf):
                                        "autopilot), degrees: how much the pose trusts it",
                                        min=0, min_open=True)
     free_tilt_sigmas_deg: tuple[float, ...] = option(
-        (3.0, 10.0), "without a logged attitude: the tilt regimes a flight may fly in "
-        "(1-sigma from nadir, degrees: stabilised or multirotor; fixed wing); its fixes' evidence "
-        "picks among them", min=0, min_open=True, max=90)
+        (3.0,), "without a logged attitude: the tilt regimes a flight may fly in (1-sigma from "
+        "nadir, degrees); with several, its fixes' evidence picks among them (e.g. [3, 10] for "
+        "a fixed wing: better on co-registered maps, worse on cross-date ones; DESIGN)", min=0,
+        min_open=True, max=90)
     pose_inflation: float = option(6.1, "reprojection residuals are worth this much less than "
                                    "independent ones (correlated matching errors); calibrated",
                                    min=1)
