@@ -15,8 +15,8 @@ import pytest
 from pyproj import Geod
 
 from mapdb import camera
-from mapdb.link.mavlink import (LinkError, MavlinkLink, MavlinkOptions, cdeg_yaw, gps_time,
-                                horizontal_accuracy, mavutil, quaternion)
+from mapdb.link.mavlink import (STREAMS, LinkError, MavlinkLink, MavlinkOptions, cdeg_yaw,
+                                gps_altitude, gps_time, horizontal_accuracy, mavutil, quaternion)
 from mapdb.link.priors import (TelemetryBuffer, autopilot_priors, body_attitude,
                                camera_attitude, fill)
 from mapdb.link.sources import LiveFrame
@@ -298,3 +298,68 @@ def test_telemetry_history_covers_a_backlog():
     buf.add("attitude", {"yaw_deg": -1.0}, t=1199.02)  # a late packet keeps the order
     assert buf.at("attitude", 1199.021)["yaw_deg"] == -1.0
     assert buf.latest("attitude") == (1000.0 + 3999 * 0.05, {"yaw_deg": 3999.0})
+
+
+def test_gps_altitude_sources_in_order():
+    fix, opts = a_fix(), MavlinkOptions("udpout:127.0.0.1:14550", ground_amsl_m=402.0)
+    assert gps_altitude(fix, opts, 999.0) == (pytest.approx(520.4), "the map surface + the fix's height")
+    bare = MavlinkOptions("udpout:127.0.0.1:14550")
+    assert gps_altitude(fix, bare, 515.5) == (515.5, "the autopilot's own altitude")
+    assert gps_altitude(a_fix(alt_m=None), opts, 515.5)[0] == 515.5  # the fix has no height
+    assert gps_altitude(fix, bare, None) == (None, "none")
+    assert gps_altitude(fix, bare, float("nan")) == (None, "none")
+
+
+def wait_for(cond, timeout: float = 5.0) -> bool:
+    end = time.time() + timeout
+    while time.time() < end and not cond():
+        time.sleep(0.02)
+    return cond()
+
+
+def test_without_a_ground_height_gps_input_is_3d_from_the_autopilots_altitude(receiver):
+    """ArduPilot's EKF3 drops a GPS below a 3D fix: the autopilot's own altitude makes it 3D."""
+    m = mavutil().mavlink
+    link = MavlinkLink(MavlinkOptions(f"udpout:127.0.0.1:{receiver.port}"))
+    try:
+        receiver.collect({"HEARTBEAT"})
+        receiver.conn.mav.global_position_int_send(1000, 488444855, 143956054, 521500, 118400,
+                                                   0, 0, 0, 26000)
+        assert wait_for(lambda: link.telemetry.latest("altitude") is not None)
+        assert link.send(a_fix(), time.time()) == ["gps_input"]
+        g = receiver.collect({"GPS_INPUT"})["GPS_INPUT"][0]
+    finally:
+        link.close()
+    assert g.fix_type == 3 and not g.ignore_flags & m.GPS_INPUT_IGNORE_FLAG_ALT
+    assert g.alt == pytest.approx(521.5, abs=1e-3)
+
+
+def test_the_autopilot_is_asked_for_what_mapdb_reads_back(receiver):
+    m = mavutil().mavlink
+    link = MavlinkLink(MavlinkOptions(f"udpout:127.0.0.1:{receiver.port}"))
+    try:
+        receiver.collect({"HEARTBEAT"})
+        mav = receiver.conn.mav
+        mav.heartbeat_send(m.MAV_TYPE_CAMERA, m.MAV_AUTOPILOT_INVALID, 0, 0, 4)  # not an autopilot
+        time.sleep(0.3)
+        assert link.autopilot is None
+        mav.heartbeat_send(m.MAV_TYPE_FIXED_WING, m.MAV_AUTOPILOT_PX4, 0, 0, 4)
+        got = receiver.collect({"COMMAND_LONG"})
+        end = time.time() + 2
+        while time.time() < end and len(got["COMMAND_LONG"]) < 4:
+            msg = receiver.conn.recv_match(type="COMMAND_LONG", blocking=True, timeout=0.1)
+            if msg is not None:
+                got["COMMAND_LONG"].append(msg)
+        asked = {(c.command, int(c.param1), int(c.param2)) for c in got["COMMAND_LONG"]}
+        assert all((c.target_system, c.target_component) == (1, 1) for c in got["COMMAND_LONG"])
+        want = {(m.MAV_CMD_SET_MESSAGE_INTERVAL, getattr(m, f"MAVLINK_MSG_ID_{name}"), us)
+                for name, us in STREAMS.items()}
+        assert asked == want | {(m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0)}
+        assert link.autopilot == (1, 1) and "ATTITUDE" in link.missing_streams()
+        mav.attitude_send(1000, 0.0, 0.0, 0.0, 0, 0, 0)
+        mav.global_position_int_send(1000, 488444855, 143956054, 520000, 118400, 0, 0, 0, 0)
+        mav.gps_raw_int_send(0, 1, 0, 0, 0, 65535, 65535, 0, 0, 0)  # no GPS fix: heard all the same
+        mav.gps_global_origin_send(488435000, 143950000, 410000)
+        assert wait_for(lambda: link.missing_streams() == [])
+    finally:
+        link.close()

@@ -3,8 +3,10 @@
 Out, per `ok` fix (`send`), the messages named in `MavlinkOptions.messages`:
 - GPS_INPUT: the fix as a GPS (ArduPilot GPS type 14). time_usec = the frame's capture time
   (UNIX us), GPS week / week ms from it; lat/lon; alt = `ground_amsl_m` + the fix's height
-  above the map when both are known (fix_type 3), else ignored (fix_type 2: ArduPilot then
-  takes height from its barometer); horiz_accuracy = 1-sigma of the covariance's major axis
+  above the map when both are known, else the autopilot's own altitude (GLOBAL_POSITION_INT.alt)
+  at the capture time (fix_type 3 either way: ArduPilot's EKF3 and PX4's EKF2 drop a GPS below
+  a 3D fix; with height from the barometer, `EK3_SRC1_POSZ` = 1, the echoed altitude is not
+  fused), else ignored (fix_type 2, said once in the log); horiz_accuracy = 1-sigma of the covariance's major axis
   (`unknown_accuracy_m` when the fix has none), hdop = that / HDOP_UERE_M; satellites 0;
   yaw = the vehicle heading the fix implies (0 = unknown); ignore_flags for velocity, speed,
   vertical accuracy and vdop, which a single fix does not measure.
@@ -19,8 +21,11 @@ Out, per `ok` fix (`send`), the messages named in `MavlinkOptions.messages`:
 A HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER, a companion computer) goes out every second.
 
 In, on a reader thread, into a `TelemetryBuffer` stamped with the receive time: ATTITUDE,
-GLOBAL_POSITION_INT (relative_alt: the height prior), GPS_RAW_INT (to compare fixes with the
-autopilot's GPS), GPS_GLOBAL_ORIGIN, the autopilot's HEARTBEAT.
+GLOBAL_POSITION_INT (relative_alt: the height prior; alt: GPS_INPUT's altitude), GPS_RAW_INT (to
+compare fixes with the autopilot's GPS), GPS_GLOBAL_ORIGIN, the autopilot's HEARTBEAT. An
+autopilot streams a companion link only what it is asked for (ArduPilot's SRn_ rates are often 0
+there), so once its HEARTBEAT is heard mapdb asks for these with MAV_CMD_SET_MESSAGE_INTERVAL
+(and MAV_CMD_REQUEST_MESSAGE for the origin), again every few seconds while one is missing.
 
 Nothing here stops localization: a send that fails (receiver gone, cable out) is logged and
 counted; only a connection string that cannot be opened or bound is an error (`LinkError`).
@@ -58,6 +63,11 @@ FREE_SIGMA_DEG = 30.0  # roll / pitch not measured by the fix (a gimballed camer
 HEARTBEAT_S = 1.0
 ERROR_LOG_S = 10.0  # transport errors are logged at most this often
 ORIGIN_REPEATS = 3  # SET_GPS_GLOBAL_ORIGIN goes out with the first few fixes (UDP may lose one)
+# what mapdb reads back: message -> the interval asked for, us
+STREAMS = {"ATTITUDE": 100_000, "GLOBAL_POSITION_INT": 200_000, "GPS_RAW_INT": 500_000}
+REQUEST_EVERY_S = 5.0  # ask again this often while a stream is missing
+REQUEST_TRIES = 5  # then give up: the autopilot may refuse (its log says why)
+ALT_MAX_AGE_S = 2.0  # the autopilot's altitude for GPS_INPUT may be this old (it moves slowly)
 
 
 class LinkError(MapdbError, OSError):
@@ -128,13 +138,26 @@ def vehicle_attitude(fix: Fix, opts: MavlinkOptions) -> Optional[tuple[float, fl
     return math.nan, math.nan, (fix.yaw_deg - opts.camera_yaw_deg) % 360.0
 
 
-def gps_input_fields(fix: Fix, capture_s: float, opts: MavlinkOptions) -> dict:
-    """Every GPS_INPUT field (the names of the message) for an ok fix."""
+def gps_altitude(fix: Fix, opts: MavlinkOptions,
+                 autopilot_amsl_m: Optional[float] = None) -> tuple[Optional[float], str]:
+    """(GPS_INPUT altitude AMSL m or None, where it came from): the map surface's height plus
+    the fix's height above it, else the autopilot's own altitude at the capture time."""
+    if opts.ground_amsl_m is not None and fix.alt_m is not None:
+        return opts.ground_amsl_m + fix.alt_m, "the map surface + the fix's height"
+    if autopilot_amsl_m is not None and math.isfinite(autopilot_amsl_m):
+        return float(autopilot_amsl_m), "the autopilot's own altitude"
+    return None, "none"
+
+
+def gps_input_fields(fix: Fix, capture_s: float, opts: MavlinkOptions,
+                     autopilot_amsl_m: Optional[float] = None) -> dict:
+    """Every GPS_INPUT field (the names of the message) for an ok fix; `autopilot_amsl_m`: the
+    autopilot's altitude at the capture time (GLOBAL_POSITION_INT.alt), see `gps_altitude`."""
     m = mavutil().mavlink
 
     week, week_ms = gps_time(capture_s)
     acc = horizontal_accuracy(fix, opts.unknown_accuracy_m)
-    alt = None if opts.ground_amsl_m is None or fix.alt_m is None else opts.ground_amsl_m + fix.alt_m
+    alt, _ = gps_altitude(fix, opts, autopilot_amsl_m)
     ignore = (m.GPS_INPUT_IGNORE_FLAG_VDOP | m.GPS_INPUT_IGNORE_FLAG_VEL_HORIZ
               | m.GPS_INPUT_IGNORE_FLAG_VEL_VERT | m.GPS_INPUT_IGNORE_FLAG_SPEED_ACCURACY
               | m.GPS_INPUT_IGNORE_FLAG_VERTICAL_ACCURACY
@@ -300,6 +323,9 @@ class MavlinkLink:
         self.autopilot_origin: Optional[tuple] = None
         self.origin: Optional[tuple] = opts.origin
         self._origin_sends = 0 if opts.origin is None else ORIGIN_REPEATS
+        self._requests, self._requested_at = 0, -REQUEST_EVERY_S
+        self.heard: set[str] = set()  # message types heard from other systems
+        self._alt_source: Optional[str] = None  # GPS_INPUT's altitude source, logged on change
         self._heartbeat()
         self._reader = threading.Thread(target=self._read_loop, name="mapdb-mavlink", daemon=True)
         self._reader.start()
@@ -352,7 +378,10 @@ class MavlinkLink:
             return []
         out = []
         if "gps_input" in self.opts.messages:
-            if self._send("gps_input", **gps_input_fields(fix, capture_s, self.opts)):
+            tel = self.telemetry.at("altitude", capture_s, max_age_s=ALT_MAX_AGE_S)
+            ap_alt = None if tel is None else tel.get("alt_amsl_m")
+            self._say_altitude(gps_altitude(fix, self.opts, ap_alt)[1])
+            if self._send("gps_input", **gps_input_fields(fix, capture_s, self.opts, ap_alt)):
                 out.append("gps_input")
         local = [m for m in ("odometry", "vision_position_estimate") if m in self.opts.messages]
         height = fix.alt_m if fix.alt_m is not None else height_m
@@ -371,7 +400,48 @@ class MavlinkLink:
             self.sent[name] += 1
         return out
 
+    def _say_altitude(self, source: str) -> None:
+        if source == self._alt_source:
+            return
+        self._alt_source = source
+        if source == "none":
+            logger.warning("MAVLink: GPS_INPUT goes out as a 2D fix (no altitude), which "
+                           "ArduPilot's EKF3 and PX4's EKF2 ignore: give --ground-amsl, or let the "
+                           "autopilot stream GLOBAL_POSITION_INT on this link")
+        else:
+            logger.info("MAVLink: GPS_INPUT altitude from %s", source)
+
     # -- in --------------------------------------------------------------------------------------
+    def missing_streams(self) -> list[str]:
+        """The messages mapdb reads back that have not arrived yet (GPS_GLOBAL_ORIGIN too)."""
+        out = [msg for msg in STREAMS if msg not in self.heard]
+        return out + (["GPS_GLOBAL_ORIGIN"] if self.autopilot_origin is None else [])
+
+    def _request_streams(self) -> None:
+        """Ask the autopilot for what is missing, at most every REQUEST_EVERY_S, REQUEST_TRIES
+        times in all."""
+        missing = self.missing_streams()
+        now = time.monotonic()
+        if (not missing or self._requests >= REQUEST_TRIES or self.autopilot is None
+                or now - self._requested_at < REQUEST_EVERY_S):
+            return
+        self._requests, self._requested_at = self._requests + 1, now
+        m, (sysid, compid) = self._m, self.autopilot
+        for msg, interval_us in STREAMS.items():
+            if msg in missing:
+                self._send("command_long", target_system=sysid, target_component=compid,
+                           command=m.MAV_CMD_SET_MESSAGE_INTERVAL, confirmation=0,
+                           param1=float(getattr(m, f"MAVLINK_MSG_ID_{msg}")),
+                           param2=float(interval_us), param3=0, param4=0, param5=0, param6=0,
+                           param7=0)
+        if "GPS_GLOBAL_ORIGIN" in missing:
+            self._send("command_long", target_system=sysid, target_component=compid,
+                       command=m.MAV_CMD_REQUEST_MESSAGE, confirmation=0,
+                       param1=float(m.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN), param2=0, param3=0,
+                       param4=0, param5=0, param6=0, param7=0)
+        logger.info("MAVLink: asked the autopilot for %s (try %d of %d)", ", ".join(missing),
+                    self._requests, REQUEST_TRIES)
+
     def _read_loop(self) -> None:
         next_beat = time.monotonic() + HEARTBEAT_S
         while not self._stop.is_set():
@@ -391,6 +461,7 @@ class MavlinkLink:
         kind = msg.get_type()
         if (msg.get_srcSystem(), msg.get_srcComponent()) == (self.opts.sysid, self.opts.compid):
             return  # our own, echoed
+        self.heard.add(kind)
         buf = self.telemetry
         if kind == "ATTITUDE":
             buf.add("attitude", {"roll_deg": math.degrees(msg.roll),
@@ -404,11 +475,13 @@ class MavlinkLink:
         elif kind == "GPS_GLOBAL_ORIGIN":
             self.autopilot_origin = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
         elif kind == "HEARTBEAT" and msg.type not in (self._m.MAV_TYPE_GCS,
-                                                      self._m.MAV_TYPE_ONBOARD_CONTROLLER):
+                                                      self._m.MAV_TYPE_ONBOARD_CONTROLLER) \
+                and msg.autopilot != self._m.MAV_AUTOPILOT_INVALID:  # not a camera or gimbal
             if self.autopilot is None:
                 logger.info("MAVLink: autopilot system %d component %d (type %d)",
                             msg.get_srcSystem(), msg.get_srcComponent(), msg.type)
             self.autopilot = (msg.get_srcSystem(), msg.get_srcComponent())
+            self._request_streams()
 
     def gps_offset_m(self, fix: Fix, capture_s: float) -> Optional[float]:
         """Distance from the fix to the autopilot's GPS (GPS_RAW_INT, 3D fix) at capture time."""
