@@ -596,6 +596,11 @@ def _messages(text: str) -> tuple:
 @click.option("--conf", "conf_text", default=None,
               help="More query settings as a JSON object or JSON file (see mapdb/query/conf.py).")
 @click.option("--profile", is_flag=True, help="Per-stage milliseconds in --fixes.")
+@click.option("--independent", is_flag=True, help="Localize every frame alone (the paper's "
+              "mode): no track filter, no search prior, no gating.")
+@click.option("--prior", "prior_text", default=None, metavar="LAT,LON,RADIUS_M", callback=_prior,
+              help="Where the flight starts (e.g. where GNSS was lost): the first frames are "
+              "searched within RADIUS_M.")
 @threads_opt
 @device_opt
 @overwrite_opt
@@ -604,7 +609,7 @@ def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
             mavlink_messages, mavlink_frame, mavlink_sysid, origin_text, ground_amsl, mount,
             camera_yaw, no_priors, nmea, srt, log_path, time_offset, hfov, focal_px, camera_file,
             alt_m, existing, keep_all, idle_stop_s, max_frames, top_k, weights, conf_text, profile,
-            threads, device, overwrite):
+            independent, prior_text, threads, device, overwrite):
     """Localize frames as they arrive from SOURCE and send each fix on (MAVLink, NMEA).
 
     Frames that arrive faster than the localizer keeps up are dropped (the newest wins); every
@@ -619,8 +624,11 @@ def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
     from mapdb.link import CameraOptions, MavlinkOptions, format_summary
     from mapdb.link import run as run_live
     from mapdb.query import QueryConf
+    from mapdb.query.track import StartPrior
 
     options = {k: v for k, v in dict(top_k=top_k, weights=weights).items() if v is not None}
+    if independent:
+        options["independent"] = True
     _conf_file(conf_text, {"--fixes": fixes, "--geojson": geojson, "--kml": kml, "--gpx": gpx,
                            "--stats": stats_path})
     conf = QueryConf.from_dict({**_conf_option(conf_text), **options})
@@ -635,8 +643,9 @@ def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
         srt=srt, log=log_path, time_offset_s=time_offset, mavlink=mav, nmea=nmea,
         ground_amsl_m=ground_amsl, fixes_path=fixes, geojson=geojson, kml=kml, gpx=gpx,
         stats_path=stats_path, profile=profile, keep_all=keep_all, existing=existing,
-        idle_stop_s=idle_stop_s, max_frames=max_frames, threads=threads, device=device,
-        overwrite=overwrite)
+        idle_stop_s=idle_stop_s, max_frames=max_frames,
+        prior=StartPrior.parse(prior_text) if prior_text else None, threads=threads,
+        device=device, overwrite=overwrite)
     click.echo(format_summary(result.summary))
     if result.damaged:
         from mapdb.query import damaged_error

@@ -22,6 +22,7 @@ from mapdb.link import CameraOptions, MavlinkOptions, run
 from mapdb.link.mavlink import mavutil
 from mapdb.link.priors import fill, log_priors, srt_priors
 from mapdb.link.sources import LiveFrame
+from mapdb.query.track import StartPrior
 from mapdb.simulate import simulate
 from mapdb.types import Frame
 from test_flight_inputs import VIDEO_FPS, gps_utc, make_video_flight, write_dataflash
@@ -109,7 +110,8 @@ def test_a_folder_filled_by_a_thread_every_fix_reaches_the_autopilot(scene, tmp_
         res = run(pack, live, camera=CameraOptions(hfov_deg=60.0),
                   mavlink=MavlinkOptions(f"udpout:127.0.0.1:{ap.port}"), fixes_path=out["csv"],
                   gpx=out["gpx"], geojson=out["geojson"], stats_path=out["json"],
-                  keep_all=True, existing=True, idle_stop_s=3.0, threads=1)
+                  keep_all=True, existing=True, idle_stop_s=3.0, threads=1,
+                  prior=StartPrior(float(rows[0]["lat"]), float(rows[0]["lon"]), 150.0))
         cam.join()
         time.sleep(0.3)
     finally:
@@ -225,6 +227,10 @@ def test_bad_link_inputs_are_one_line(scene, tmp_path):
     r = cli_run("-q", "run", pack, "--source", flight, "--mavlink", "udpout:127.0.0.1:1",
                 "--mavlink-message", "gps_input,odometr")
     assert "choose from" in one_error_line(r)
+    r = cli_run("-q", "run", pack, "--source", flight, "--prior", "10,10,100")
+    assert "lies outside the pack" in one_error_line(r)
+    r = cli_run("-q", "run", pack, "--source", flight, "--prior", "10,10,0")  # a usage error
+    assert r.exit_code == 2 and "LAT,LON,RADIUS_M" in r.output
 
 
 def test_query_gpx_and_eval_plots_over_the_pack(scene, tmp_path):

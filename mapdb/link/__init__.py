@@ -185,13 +185,15 @@ def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], 
         kml: Optional[Path] = None, gpx: Optional[Path] = None, stats_path: Optional[Path] = None,
         profile: bool = False, keep_all: bool = False, existing: bool = False,
         idle_stop_s: Optional[float] = None, max_frames: Optional[int] = None,
-        priors: Sequence[prior_sources.PriorFn] = (), threads: Optional[int] = None,
-        device: str = "cpu", overwrite: bool = False) -> RunResult:
+        priors: Sequence[prior_sources.PriorFn] = (), prior: Optional[Any] = None,
+        threads: Optional[int] = None, device: str = "cpu", overwrite: bool = False) -> RunResult:
     """Localize the frames of `source` as they arrive (see the module docstring).
 
     `srt` (a video source's DJI SRT; default: the one beside it), `log` (a ULog / DataFlash
     log; `time_offset_s` added to photo EXIF times gives UTC): telemetry priors.
     `priors`: extra prior sources (callables LiveFrame -> Frame fields), consulted first.
+    `prior`: where the flight starts (`mapdb.query.track.StartPrior`, `--prior`): the first
+    frames are searched within it until the track locks.
     `ground_amsl_m`: the map surface's height above MSL, for MSL altitudes in GPS_INPUT / GGA.
     `keep_all`: localize every frame (a replay) instead of dropping to the newest.
     """
@@ -218,6 +220,7 @@ def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], 
         raise
     try:
         loc = Localizer(pack, conf, device=device)
+        loc.set_start(prior)
         if outs.mav is not None and mavlink.priors:
             chain.append(prior_sources.autopilot_priors(outs.mav.telemetry, mavlink.mount,
                                                         mavlink.camera_yaw_deg))
