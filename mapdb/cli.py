@@ -555,7 +555,10 @@ def _messages(text: str) -> tuple:
 @click.option("--origin", "origin_text", default=None, help="LAT,LON[,ALT_AMSL] of the local "
               "frame for ODOMETRY / VISION (default: the autopilot's origin, else the first fix).")
 @click.option("--ground-amsl", type=Bounded(-500, 9000), default=None,
-              help="Height of the map surface above MSL, m: makes GPS_INPUT / GGA 3D.")
+              help="Height of the map surface above MSL, m: GPS_INPUT / GGA altitude.")
+@click.option("--gps-satellites", type=click.IntRange(0, 60), default=10, show_default=True,
+              help="Satellite count GPS_INPUT and GGA report (mapdb sees none; an EKF inflates "
+              "the accuracy of a GPS with 5 or fewer).")
 @click.option("--mount", type=click.Choice(["gimbal", "fixed"]), default="gimbal",
               show_default=True, help="Camera on a nadir gimbal (heading from the autopilot) or "
               "fixed to the body (its whole attitude).")
@@ -606,7 +609,8 @@ def _messages(text: str) -> tuple:
 @overwrite_opt
 @clean_errors(interrupted="the outputs hold every fix made before the stop")
 def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
-            mavlink_messages, mavlink_frame, mavlink_sysid, origin_text, ground_amsl, mount,
+            mavlink_messages, mavlink_frame, mavlink_sysid, origin_text, ground_amsl,
+            gps_satellites, mount,
             camera_yaw, no_priors, nmea, srt, log_path, time_offset, hfov, focal_px, camera_file,
             alt_m, existing, keep_all, idle_stop_s, max_frames, top_k, weights, conf_text, profile,
             independent, prior_text, threads, device, overwrite):
@@ -641,7 +645,7 @@ def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
     result = run_live(
         pack, source, conf=conf, camera=CameraOptions(hfov, focal_px, camera_file, alt_m),
         srt=srt, log=log_path, time_offset_s=time_offset, mavlink=mav, nmea=nmea,
-        ground_amsl_m=ground_amsl, fixes_path=fixes, geojson=geojson, kml=kml, gpx=gpx,
+        ground_amsl_m=ground_amsl, gps_satellites=gps_satellites, fixes_path=fixes, geojson=geojson, kml=kml, gpx=gpx,
         stats_path=stats_path, profile=profile, keep_all=keep_all, existing=existing,
         idle_stop_s=idle_stop_s, max_frames=max_frames,
         prior=StartPrior.parse(prior_text) if prior_text else None, threads=threads,

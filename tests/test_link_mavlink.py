@@ -165,7 +165,7 @@ def test_every_field_arrives_decoded(receiver):
     assert g.horiz_accuracy == pytest.approx(horizontal_accuracy(fix, 25.0), rel=1e-6)
     assert 2.5 < g.horiz_accuracy < 3.0  # the major axis of (1.2, 2.5, 0.9)
     assert g.hdop == pytest.approx(g.horiz_accuracy / 5.0, rel=1e-6)
-    assert g.satellites_visible == 0 and g.gps_id == 0
+    assert g.satellites_visible == 10 and g.gps_id == 0  # nominal: no EKF inflates it
     ignored = (m.GPS_INPUT_IGNORE_FLAG_VDOP | m.GPS_INPUT_IGNORE_FLAG_VEL_HORIZ
                | m.GPS_INPUT_IGNORE_FLAG_VEL_VERT | m.GPS_INPUT_IGNORE_FLAG_SPEED_ACCURACY
                | m.GPS_INPUT_IGNORE_FLAG_VERTICAL_ACCURACY)
@@ -200,7 +200,7 @@ def test_a_fix_without_covariance_height_or_yaw(receiver):
     origin is the first fix, told to the autopilot."""
     m = mavutil().mavlink
     link = MavlinkLink(MavlinkOptions(f"udpout:127.0.0.1:{receiver.port}",
-                                      messages=("gps_input", "odometry")))
+                                      messages=("gps_input", "odometry"), satellites=0))
     try:
         fix = a_fix(sigma_e_m=None, sigma_n_m=None, cov_en_m2=None, alt_m=None, yaw_deg=None,
                     roll_deg=None, pitch_deg=None, confidence=None, position=Position.CENTRE)
@@ -211,7 +211,7 @@ def test_a_fix_without_covariance_height_or_yaw(receiver):
         link.close()
     g = got["GPS_INPUT"][0]
     assert g.ignore_flags & m.GPS_INPUT_IGNORE_FLAG_ALT and g.fix_type == 2 and g.yaw == 0
-    assert g.horiz_accuracy == 25.0 and g.hdop == 5.0
+    assert g.horiz_accuracy == 25.0 and g.hdop == 5.0 and g.satellites_visible == 0
     o = got["ODOMETRY"][0]
     assert (o.x, o.y, o.z) == pytest.approx((0.0, 0.0, -100.0), abs=1e-3)
     assert math.isnan(o.q[0]) and o.quality == 0

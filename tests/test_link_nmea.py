@@ -45,7 +45,8 @@ def test_gga_and_rmc_read_back():
     assert len(g) == 15 and g[0] == "GPGGA" and g[1] == "100003.25"
     assert degrees(g[2], g[3], 2) == pytest.approx(f.lat, abs=1e-7) and g[3] == "N"
     assert degrees(g[4], g[5], 3) == pytest.approx(f.lon, abs=1e-7) and g[5] == "W"
-    assert (g[6], g[7], g[8], g[9], g[10]) == ("1", "00", "0.4", "520.4", "M")
+    assert (g[6], g[7], g[8], g[9], g[10]) == ("1", "10", "0.4", "520.4", "M")
+    assert parse(gga(f, WHEN, 2.0, satellites=0))[7] == "00"
     r = parse(rmc(f, WHEN))
     assert len(r) == 13 and r[0] == "GPRMC" and (r[1], r[2], r[9], r[12]) == (
         "100003.25", "A", "010624", "A")

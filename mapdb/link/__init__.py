@@ -25,7 +25,7 @@ from typing import Any, Mapping, Optional, Sequence, Union
 
 from mapdb.errors import InputError
 from mapdb.link import priors as prior_sources
-from mapdb.link.mavlink import LinkError, MavlinkLink, MavlinkOptions
+from mapdb.link.mavlink import NOMINAL_SATELLITES, LinkError, MavlinkLink, MavlinkOptions
 from mapdb.link.sources import FrameSlot, LiveFrame, VideoSource, feed, open_source
 from mapdb.link.stats import FrameRecord, format_summary, summary, write_stats
 from mapdb.types import Fix, Frame
@@ -72,7 +72,8 @@ class _Outputs:
     """Where each fix goes as soon as it is made."""
 
     def __init__(self, mavlink: Optional[MavlinkOptions], nmea: Optional[str],
-                 fixes_path: Optional[Path], profile: bool, ground_amsl_m: Optional[float]):
+                 fixes_path: Optional[Path], profile: bool, ground_amsl_m: Optional[float],
+                 satellites: int):
         from mapdb.link.nmea import NmeaOut
         from mapdb.query.output import FixWriter
 
@@ -82,7 +83,7 @@ class _Outputs:
                 self.mav = MavlinkLink(mavlink)
             if nmea is not None:
                 acc = mavlink.unknown_accuracy_m if mavlink is not None else 25.0
-                self.nmea = NmeaOut(nmea, acc, ground_amsl_m)
+                self.nmea = NmeaOut(nmea, acc, ground_amsl_m, satellites=satellites)
             if fixes_path is not None:
                 self.writer = FixWriter(Path(fixes_path), profile)
         except BaseException:
@@ -181,6 +182,7 @@ def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], 
         log: Optional[Path] = None, time_offset_s: Optional[float] = None,
         mavlink: Optional[MavlinkOptions] = None,
         nmea: Optional[str] = None, ground_amsl_m: Optional[float] = None,
+        gps_satellites: int = NOMINAL_SATELLITES,
         fixes_path: Optional[Path] = None, geojson: Optional[Path] = None,
         kml: Optional[Path] = None, gpx: Optional[Path] = None, stats_path: Optional[Path] = None,
         profile: bool = False, keep_all: bool = False, existing: bool = False,
@@ -195,6 +197,7 @@ def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], 
     `prior`: where the flight starts (`mapdb.query.track.StartPrior`, `--prior`): the first
     frames are searched within it until the track locks.
     `ground_amsl_m`: the map surface's height above MSL, for MSL altitudes in GPS_INPUT / GGA.
+    `gps_satellites`: the satellite count GPS_INPUT and GGA report (a nominal one, see mavlink).
     `keep_all`: localize every frame (a replay) instead of dropping to the newest.
     """
     from mapdb import extract
@@ -208,13 +211,14 @@ def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], 
     inputs = [Path(pack)] + ([Path(source)] if Path(source).exists() else []) + [
         Path(p) for p in (srt, log, camera.camera_file, conf.weights, conf.head) if p is not None]
     check_outputs(outputs, inputs, overwrite=overwrite)
-    if mavlink is not None and ground_amsl_m is not None:
-        mavlink = replace(mavlink, ground_amsl_m=ground_amsl_m)
+    if mavlink is not None:
+        mavlink = replace(mavlink, satellites=gps_satellites, ground_amsl_m=(
+            ground_amsl_m if ground_amsl_m is not None else mavlink.ground_amsl_m))
     extract.set_threads(threads)
     src = open_source(str(source), existing=existing, idle_stop_s=idle_stop_s)
     try:
         chain = list(priors) + _file_priors(src, srt, log, time_offset_s)
-        outs = _Outputs(mavlink, nmea, fixes_path, profile, ground_amsl_m)
+        outs = _Outputs(mavlink, nmea, fixes_path, profile, ground_amsl_m, gps_satellites)
     except BaseException:
         src.close()
         raise

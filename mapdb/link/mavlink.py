@@ -7,7 +7,9 @@ Out, per `ok` fix (`send`), the messages named in `MavlinkOptions.messages`:
   at the capture time (fix_type 3 either way: ArduPilot's EKF3 and PX4's EKF2 drop a GPS below
   a 3D fix; with height from the barometer, `EK3_SRC1_POSZ` = 1, the echoed altitude is not
   fused), else ignored (fix_type 2, said once in the log); horiz_accuracy = 1-sigma of the covariance's major axis
-  (`unknown_accuracy_m` when the fix has none), hdop = that / HDOP_UERE_M; satellites 0;
+  (`unknown_accuracy_m` when the fix has none), hdop = that / HDOP_UERE_M; satellites_visible =
+  `satellites`, a nominal count (NOMINAL_SATELLITES): ArduPilot's EKF3 doubles the noise of a
+  GPS with 4 satellites or fewer (1.4x at 5), which would halve the weight of a calibrated fix;
   yaw = the vehicle heading the fix implies (0 = unknown); ignore_flags for velocity, speed,
   vertical accuracy and vdop, which a single fix does not measure.
 - ODOMETRY / VISION_POSITION_ESTIMATE: position in the autopilot's local frame (x north,
@@ -56,6 +58,7 @@ GPS_EPOCH_UNIX = 315964800  # 1980-01-06T00:00:00Z
 GPS_LEAP_S = 18  # GPS time - UTC, unchanged since 2017-01-01
 SECONDS_PER_WEEK = 7 * 86400
 HDOP_UERE_M = 5.0  # nominal GPS range error: HDOP x UERE ~ 1-sigma horizontal error
+NOMINAL_SATELLITES = 10  # reported as satellites in view: enough that no EKF inflates the accuracy
 UINT16_MAX = 65535
 HEIGHT_SIGMA_FRAC = 0.05  # 1-sigma of the fix's height, as a fraction of it
 ATTITUDE_SIGMA_DEG = 2.0  # roll / pitch / yaw 1-sigma of a solved camera pose
@@ -87,6 +90,7 @@ class MavlinkOptions:
     mount: str = "gimbal"  # camera on a nadir gimbal, or 'fixed' to the body
     camera_yaw_deg: float = 0.0  # image top's heading relative to the nose, clockwise
     unknown_accuracy_m: float = 25.0  # horizontal accuracy sent for a fix without covariance
+    satellites: int = NOMINAL_SATELLITES  # GPS_INPUT.satellites_visible (mapdb sees none)
     priors: bool = True  # the autopilot's attitude / altitude become the frames' priors
 
     def __post_init__(self) -> None:
@@ -168,7 +172,7 @@ def gps_input_fields(fix: Fix, capture_s: float, opts: MavlinkOptions,
                 lat=int(round(fix.lat * 1e7)), lon=int(round(fix.lon * 1e7)),
                 alt=float(alt) if alt is not None else 0.0, hdop=acc / HDOP_UERE_M,
                 vdop=float(UINT16_MAX), vn=0.0, ve=0.0, vd=0.0, speed_accuracy=0.0,
-                horiz_accuracy=acc, vert_accuracy=0.0, satellites_visible=0,
+                horiz_accuracy=acc, vert_accuracy=0.0, satellites_visible=opts.satellites,
                 yaw=cdeg_yaw(None if att is None else att[2]))
 
 

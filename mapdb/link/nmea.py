@@ -3,7 +3,8 @@
 Targets (`--nmea`): `udp:HOST:PORT` (one datagram per fix, both sentences), or a serial port
 `/dev/ttyUSB0[:BAUD]` / `serial:/dev/ttyUSB0:BAUD` / `COM3[:BAUD]` (pyserial; default 9600
 baud). Talker GP; time = the frame's capture time (UTC); GGA quality 1 (a GPS fix, what
-receivers expect; `quality=6` says 'estimated'), 00 satellites, HDOP = accuracy / 5 m, altitude
+receivers expect; `quality=6` says 'estimated'), a nominal satellite count (10, as GPS_INPUT's:
+an EKF inflates a GPS with few), HDOP = accuracy / 5 m, altitude
 above MSL only when the map surface's height is given; RMC status A, mode A, speed and course
 empty (a single fix does not measure them). Only ok fixes are sent: a receiver sees a gap, not
 a made-up position, when a frame cannot be localized. A failed write is logged, never raised.
@@ -17,7 +18,8 @@ import time
 from datetime import datetime, timezone
 from typing import Optional
 
-from mapdb.link.mavlink import HDOP_UERE_M, ERROR_LOG_S, LinkError, horizontal_accuracy
+from mapdb.link.mavlink import (ERROR_LOG_S, HDOP_UERE_M, NOMINAL_SATELLITES, LinkError,
+                                horizontal_accuracy)
 from mapdb.types import Fix
 
 logger = logging.getLogger(__name__)
@@ -52,12 +54,12 @@ def _utc(unix_s: float) -> datetime:
 
 
 def gga(fix: Fix, unix_s: float, accuracy_m: float, alt_msl_m: Optional[float] = None,
-        quality: int = 1) -> str:
+        quality: int = 1, satellites: int = NOMINAL_SATELLITES) -> str:
     t = _utc(unix_s)
     lat, ns = _dm(fix.lat, 2, "N", "S")
     lon, ew = _dm(fix.lon, 3, "E", "W")
     alt = "" if alt_msl_m is None else f"{alt_msl_m:.1f}"
-    body = (f"GPGGA,{t:%H%M%S}.{t.microsecond // 10000:02d},{lat},{ns},{lon},{ew},{quality},00,"
+    body = (f"GPGGA,{t:%H%M%S}.{t.microsecond // 10000:02d},{lat},{ns},{lon},{ew},{quality},{satellites:02d},"
             f"{accuracy_m / HDOP_UERE_M:.1f},{alt},{'M' if alt else ''},,,,")
     return sentence(body)
 
@@ -72,11 +74,12 @@ def rmc(fix: Fix, unix_s: float) -> str:
 
 
 def sentences(fix: Fix, unix_s: float, unknown_accuracy_m: float = 25.0,
-              ground_amsl_m: Optional[float] = None, quality: int = 1) -> str:
+              ground_amsl_m: Optional[float] = None, quality: int = 1,
+              satellites: int = NOMINAL_SATELLITES) -> str:
     """GGA + RMC of an ok fix."""
     alt = None if ground_amsl_m is None or fix.alt_m is None else ground_amsl_m + fix.alt_m
     acc = horizontal_accuracy(fix, unknown_accuracy_m)
-    return gga(fix, unix_s, acc, alt, quality) + rmc(fix, unix_s)
+    return gga(fix, unix_s, acc, alt, quality, satellites) + rmc(fix, unix_s)
 
 
 def parse_target(target: str) -> tuple[str, str, int]:
@@ -97,8 +100,9 @@ class NmeaOut:
     """An open NMEA target; `send(fix, capture_s)` writes GGA + RMC."""
 
     def __init__(self, target: str, unknown_accuracy_m: float = 25.0,
-                 ground_amsl_m: Optional[float] = None, quality: int = 1) -> None:
-        self.target = target
+                 ground_amsl_m: Optional[float] = None, quality: int = 1,
+                 satellites: int = NOMINAL_SATELLITES) -> None:
+        self.target, self.satellites = target, satellites
         self.kind, where, n = parse_target(target)
         self.unknown_accuracy_m, self.ground_amsl_m, self.quality = \
             unknown_accuracy_m, ground_amsl_m, quality
@@ -125,7 +129,7 @@ class NmeaOut:
         if not fix.ok or fix.lat is None:
             return False
         data = sentences(fix, capture_s, self.unknown_accuracy_m, self.ground_amsl_m,
-                         self.quality).encode("ascii")
+                         self.quality, self.satellites).encode("ascii")
         try:
             if self.kind == "udp":
                 self._sock.sendto(data, self._addr)
