@@ -40,6 +40,20 @@ def test_ambiguous_when_another_place_is_almost_as_good():
     assert p.decide([best, cand(4, 30, (200.0, 0.0))]).status is Status.OK
 
 
+def test_another_place_scales_with_the_frames_footprint():
+    """A 1.5 km-wide frame's overlapping tiles verify it tens of metres apart: one place."""
+    p = Policy(QueryConf(distinct_ratio=0.7, distinct_m=15.0, distinct_frac=0.1))
+    assert p.distinct(None) == 15.0 and p.distinct(100.0) == 15.0  # low frames: the metre floor
+    assert p.distinct(1500.0) == 150.0
+    best, other_tile = cand(2, 62, (0.0, 0.0)), cand(1, 50, (18.0, 7.0))
+    assert p.decide([best, other_tile]).status is Status.AMBIGUOUS  # the fixed 15 m radius
+    assert p.decide([best, other_tile], p.distinct(1500.0)).status is Status.OK
+    alias = cand(3, 50, (430.0, 0.0))  # a wrong tile lies a good share of the footprint away
+    assert p.decide([best, alias], p.distinct(1500.0)).status is Status.AMBIGUOUS
+    assert p.seen((18.0, 7.0), [cand(4, 45, (0.0, 0.0))], p.distinct(1500.0))
+    assert not p.seen((18.0, 7.0), [cand(4, 45, (0.0, 0.0))])
+
+
 def test_a_swept_rival_counts_at_its_own_bar():
     p = Policy(QueryConf(distinct_ratio=0.7))
     best = cand(1, 50, (0.0, 0.0))

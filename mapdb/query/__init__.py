@@ -240,7 +240,9 @@ class Localizer:
                     break
             if self.policy.settled(self.policy.best(verified)):
                 break
-        return self.policy.decide(verified)
+        # the frame's ground width, when its scale is known rather than swept
+        width = shot.image.shape[1] * plans[0].frame_gsd / decoded if plans[0].known else None
+        return self.policy.decide(verified, self.policy.distinct(width))
 
     def _shot(self, frame: Frame, image: np.ndarray) -> Shot:
         from mapdb import camera, prepare

@@ -53,6 +53,9 @@ class QueryConf(Conf):
                                    min_open=True)
     distinct_m: float = option(15.0, "'another place': a verified position farther than this "
                                "from the best, metres", min=0, min_open=True)
+    distinct_frac: float = option(0.1, "... and farther than this fraction of the frame's "
+                                  "ground width (a high frame's candidates spread more)", min=0,
+                                  max=1)
     accept_inliers: int = option(40, "stop trying hypotheses once a fix is this well verified",
                                  min=1, max=100000)
     scale_tol: float = option(1.6, "accepted homography scale range when the frame's gsd is "

@@ -180,6 +180,8 @@ class Verifier:
         from mapdb import prepare
 
         c = self.conf
+        # 'another place', metres: scaled by the frame's ground width when its scale is known
+        radius = self.policy.distinct(image.shape[1] * image_gsd if plan.known else None)
         if c.retrieval_only:  # ablation: the retrieved tile's centre is the fix
             top = cands[0]
             top.center_px = (self.tile_px / 2.0, self.tile_px / 2.0)
@@ -201,7 +203,7 @@ class Verifier:
         out: list = []
         for cand in cands:
             with timer("coarse"):
-                box = self.region_b(q, prep, cand, out)
+                box = self.region_b(q, prep, cand, out, radius)
             if box is None:
                 continue
             with timer("tile"):
@@ -217,7 +219,7 @@ class Verifier:
                     break  # near a prediction, the first well-verified tile is the answer
         return out
 
-    def region_b(self, q, prep, cand, verified: list):
+    def region_b(self, q, prep, cand, verified: list, radius: Optional[float] = None):
         """Where in the tile to look (x0, y0, x1, y1 tile px): around SASCM's estimate of where
         the frame centre lands, or the whole tile; None when that place is already verified."""
         from mapdb import coarse
@@ -235,7 +237,7 @@ class Verifier:
         # centre of the frame crop's cell grid -> where the frame centre lands
         cy = (r + 0.5) * s + (prep.center[1] - oy - q.dense.shape[0] * s / 2)
         cx = (col + 0.5) * s + (prep.center[0] - ox - q.dense.shape[1] * s / 2)
-        if self.policy.seen(self.world(cand.tile, (cx, cy)), verified):
+        if self.policy.seen(self.world(cand.tile, (cx, cy)), verified, radius):
             return None
         half = side * self.conf.region_margin / 2 + 2 * s
         return (cx - half, cy - half, cx + half, cy + half)

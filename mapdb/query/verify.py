@@ -3,7 +3,13 @@
 Pure decisions over `Candidate` records (no models, no pack): a candidate counts when its
 inliers reach its own bar (`min_inliers` x `factor`: a swept yaw hypothesis, one try among
 many, must be better verified); the best by score wins; it is refused as AMBIGUOUS when another
-place (farther than `distinct_m`) has almost as much evidence; NO_MATCH when nothing passes.
+place has almost as much evidence; NO_MATCH when nothing passes.
+
+"Another place" is farther than `distinct_m` and than `distinct_frac` of the frame's ground
+width: overlapping tiles verify one frame at centres that differ by a few frame pixels, i.e. by
+a share of the footprint (on cross-date NAIP flights at 1-1.8 km, not the benchmark's dates, up
+to 4 % of the width, 80 m; a wrong tile lay 28 % or more away), so a fixed radius in metres
+called a high frame's own overlapping tiles rivals.
 """
 
 from __future__ import annotations
@@ -68,18 +74,29 @@ class Policy:
         ok = [v for v in verified if self.passes(v)]
         return max(ok, key=lambda v: v.score, default=None)
 
-    def seen(self, xy: Sequence[float], verified: Sequence[Candidate]) -> bool:
+    def distinct(self, width_m: Optional[float] = None) -> float:
+        """Metres between two places for a frame whose footprint is `width_m` wide."""
+        if width_m is None or not width_m > 0:
+            return self.conf.distinct_m
+        return max(self.conf.distinct_m, self.conf.distinct_frac * width_m)
+
+    def seen(self, xy: Sequence[float], verified: Sequence[Candidate],
+             radius: Optional[float] = None) -> bool:
         """Overlapping tiles show the same ground: a candidate whose coarse match puts the frame
         where an earlier one already verified it well adds nothing (not even a rival)."""
+        r = self.conf.distinct_m if radius is None else radius
         return any(v.inliers >= self.conf.accept_inliers and v.xy is not None
-                   and distance(v.xy, xy) <= self.conf.distinct_m for v in verified)
+                   and distance(v.xy, xy) <= r for v in verified)
 
-    def rival(self, best: Candidate, verified: Sequence[Candidate]) -> Optional[Candidate]:
-        """The best-verified candidate that puts the frame somewhere else."""
+    def rival(self, best: Candidate, verified: Sequence[Candidate],
+              radius: Optional[float] = None) -> Optional[Candidate]:
+        """The best-verified candidate that puts the frame somewhere else (farther than
+        `radius`, default `distinct_m`)."""
         if self.conf.retrieval_only or best.xy is None:
             return None
+        r = self.conf.distinct_m if radius is None else radius
         others = [v for v in verified if v is not best and v.xy is not None
-                  and distance(v.xy, best.xy) > self.conf.distinct_m]
+                  and distance(v.xy, best.xy) > r]
         return max(others, key=lambda v: v.evidence, default=None)
 
     @property
@@ -96,14 +113,15 @@ class Policy:
             return Status.OK
         return Status.INCONSISTENT
 
-    def decide(self, verified: Sequence[Candidate]) -> Decision:
+    def decide(self, verified: Sequence[Candidate], radius: Optional[float] = None) -> Decision:
+        """The fix among `verified`; `radius`: metres between two places (`distinct`)."""
         best = self.best(verified)
         if best is None:
             top = max(verified, key=lambda v: v.inliers, default=None)
             n = 0 if top is None else top.inliers
             return Decision(Status.NO_MATCH, top,
                             message=f"best candidate has {n} plausible inliers, not enough")
-        rival = self.rival(best, verified)
+        rival = self.rival(best, verified, radius)
         if rival is not None and rival.evidence > self.conf.distinct_ratio * best.evidence:
             # Two places explain the frame about equally well: a guess, not a fix.
             return Decision(Status.AMBIGUOUS, best, rival,
