@@ -92,6 +92,19 @@ def seed_all(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def _start(output: Path, overwrite: bool, seed: int, sources: Sequence[str],
+           val_sources: Sequence[str], data_root: Optional[Path]):
+    """(output, training places, validation places) of a run about to start: the output is
+    refused when it exists (unless `overwrite`), every random generator seeded."""
+    output = Path(output)
+    if output.exists() and not overwrite:
+        raise InputError(f"{output} exists; pass --overwrite to replace it")
+    seed_all(seed)
+    places = pairs_mod.resolve_sources(sources, data_root)
+    val_places = pairs_mod.resolve_sources(val_sources, data_root) if val_sources else []
+    return output, places, val_places
+
+
 def cached_dataset(places, conf: pairs_mod.PairConf, backbone, backbone_sha: str, seed: int,
                    cache_dir: Optional[Path]) -> pairs_mod.Dataset:
     """`pairs.build_dataset`, reused from `cache_dir` when the same places, conf, seed and
@@ -125,14 +138,10 @@ def train_sascm(sources: Sequence[str], output: Path, val_sources: Sequence[str]
     from mapdb.models import sascm as sascm_model
     from mapdb.train import sascm
 
-    output = Path(output)
-    if output.exists() and not overwrite:
-        raise InputError(f"{output} exists; pass --overwrite to replace it")
     pair_conf = pair_conf or pairs_mod.PairConf()
     train_conf = train_conf or sascm.TrainConf()
-    seed_all(train_conf.seed)
-    places = pairs_mod.resolve_sources(sources, data_root)
-    val_places = pairs_mod.resolve_sources(val_sources, data_root) if val_sources else []
+    output, places, val_places = _start(output, overwrite, train_conf.seed, sources,
+                                        val_sources, data_root)
     overlap = {str(d) for p in places for d in p.dates} & {str(d) for p in val_places
                                                           for d in p.dates}
     if overlap and any(p.frac == (0.0, 0.0, 1.0, 1.0) for p in val_places):
@@ -193,15 +202,11 @@ def train_fine(sources: Sequence[str], output: Path, val_sources: Sequence[str] 
     from mapdb.models import xfeat
     from mapdb.train import fine
 
-    output = Path(output)
-    if output.exists() and not overwrite:
-        raise InputError(f"{output} exists; pass --overwrite to replace it")
     warp_conf = warp_conf or fine.WarpConf()
     train_conf = train_conf or fine.FineTrainConf()
-    seed_all(train_conf.seed)
+    output, places, val_places = _start(output, overwrite, train_conf.seed, sources,
+                                        val_sources, data_root)
     rng = np.random.default_rng(train_conf.seed)
-    places = pairs_mod.resolve_sources(sources, data_root)
-    val_places = pairs_mod.resolve_sources(val_sources, data_root) if val_sources else []
     t0 = time.perf_counter()
     crops = fine.map_crops(places, max(1, n_pairs // 4), warp_conf, rng)
     if not crops:
