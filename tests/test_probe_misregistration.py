@@ -1,0 +1,87 @@
+"""tools/probe_misregistration.py on generated textured rasters: it recovers a known sub-pixel shift
+(through the simulator's photometric change and JPEG), reads a shift that lives only in the
+georeference in metres with the right sign, and keeps few windows of two unrelated images."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import texture
+
+TOOL = Path(__file__).resolve().parents[1] / "tools" / "probe_misregistration.py"
+RES = 0.5
+ORIGIN = (500000.0, 5000000.0)
+
+
+@pytest.fixture(scope="module")
+def probe():
+    spec = importlib.util.spec_from_file_location("mapdb_probe_misregistration_tool", TOOL)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up while the file executes
+    spec.loader.exec_module(mod)
+    yield mod
+    sys.modules.pop(spec.name, None)
+
+
+def rich_texture(h: int, w: int, seed: int) -> np.ndarray:
+    """conftest's texture plus a 2 px-correlated random field: aerial images have texture at every
+    scale, while the bare texture's flat blobs hold only pixel noise, which the control's blur,
+    noise and JPEG wipe out (the probe then has nothing to measure there)."""
+    rng = np.random.default_rng(seed + 100)
+    fine = cv2.GaussianBlur(rng.normal(0, 1, (h, w)).astype(np.float32), (0, 0), 2.0)
+    return np.clip(texture(h, w, seed) + (fine / fine.std() * 25)[..., None], 0, 255).astype(np.uint8)
+
+
+def test_recovers_a_known_subpixel_shift(probe, make_geotiff):
+    rgb = rich_texture(384, 384, 3)
+    shift = (0.37, -0.81)  # px, x east, y south
+    a = make_geotiff("a.tif", size=(384, 384), res=RES, origin=ORIGIN, data=rgb)
+    b = make_geotiff("b.tif", size=(384, 384), res=RES, origin=ORIGIN,
+                     data=np.clip(np.rint(probe.fourier_shift(rgb.astype(np.float32), *shift)),
+                                  0, 255).astype(np.uint8))
+    r = probe.probe_pair(a, b, window=64, footprint_m=100.0, control=False)
+    field, keep = r["field"], r["keep"]
+    assert r["res_m"] == pytest.approx(RES)
+    assert keep.sum() >= 0.9 * len(keep) and len(keep) >= 50
+    err = np.median(field.fwd[keep], axis=0) - np.array(shift)
+    assert np.abs(err).max() < 0.03, err
+    s = r["summary"]  # metres, east / north: content moved east and north
+    assert s["mean_e"] == pytest.approx(shift[0] * RES, abs=0.02)
+    assert s["mean_n"] == pytest.approx(-shift[1] * RES, abs=0.02)
+    assert s["spread_rms"] < 0.05 and s["fp_median"] < 0.05
+
+    # The same-date control's photometric change and JPEG on top of the shift.
+    imgs = probe.load_pair(a, a)
+    ctrl = probe.measure_field(imgs.a, probe.control_image(imgs.a, shift, seed=1), imgs.valid, 64)
+    ck = ctrl.kept()
+    assert ck.sum() >= 0.9 * len(ck)
+    e = np.linalg.norm(ctrl.fwd[ck] - np.array(shift), axis=1)
+    assert np.median(e) < 0.05, np.median(e)
+
+
+def test_shift_in_the_georeference_is_read_in_metres(probe, make_geotiff):
+    rgb = rich_texture(320, 320, 4)
+    a = make_geotiff("a.tif", size=(320, 320), res=RES, origin=ORIGIN, data=rgb)
+    # Same pixels, georeferenced 3 px further east: on A's grid B's content sits 1.5 m east.
+    b = make_geotiff("b.tif", size=(320, 320), res=RES, origin=(ORIGIN[0] + 3 * RES, ORIGIN[1]),
+                     data=rgb)
+    r = probe.probe_pair(a, b, window=64, control=False)
+    s = r["summary"]
+    assert s["kept"] >= 0.9 * s["n"]
+    assert s["mean_e"] == pytest.approx(1.5, abs=0.02)
+    assert s["mean_n"] == pytest.approx(0.0, abs=0.02)
+    assert s["median"] == pytest.approx(1.5, abs=0.02)
+
+
+def test_rejects_unrelated_images(probe, make_geotiff):
+    a = make_geotiff("a.tif", size=(384, 384), res=RES, origin=ORIGIN, data=rich_texture(384, 384, 5))
+    b = make_geotiff("b.tif", size=(384, 384), res=RES, origin=ORIGIN, data=rich_texture(384, 384, 6))
+    r = probe.probe_pair(a, b, window=64, control=False)
+    keep = r["keep"]
+    assert len(keep) >= 50
+    assert keep.sum() <= 0.05 * len(keep), (keep.sum(), len(keep))
