@@ -15,12 +15,15 @@ control below it is off by ~0.1 px (peak locking), so it is only reported beside
 
 A window is kept when (a) its peak response is at least `MIN_RESPONSE`, (b) the shift is well inside
 the window (|shift| <= window / 8), (c) forward (A -> B) and backward (B -> A, windows on B's grid)
-shifts agree to `FB_TOL_PX`. MIN_RESPONSE comes from two controls run on every pair: the
-*same-date control* (A against A shifted by a known sub-pixel amount through a Fourier phase ramp,
-then given the benchmark simulator's photometric change (`simulate.apply_appearance` with its
-DEFAULT_APPEARANCE ranges) and JPEG at the simulator's quality) must recover the shift to a few
-hundredths of a pixel; the *null* (A against B rotated 180 degrees: same statistics, unrelated
-content) gives the responses of chance peaks, and MIN_RESPONSE sits above all of them.
+shifts agree to `FB_TOL_PX`. Two controls run on every pair. The *same-date control* (A against A
+shifted by a known sub-pixel amount through a Fourier phase ramp, then given the benchmark
+simulator's photometric change (`simulate.apply_appearance`, one draw from its DEFAULT_APPEARANCE
+ranges) and a JPEG round trip at the simulator's quality) must recover the shift to a few
+hundredths of a pixel: it bounds the probe's own error, and shows that a true match through that
+photometric change scores >= 0.7. The *null* (A against B rotated 180 degrees: same statistics,
+unrelated content) gives the responses of chance peaks. Cross-date windows score between the two
+(median 0.09-0.25), so the null, not the control, sets MIN_RESPONSE: it is above the null's p99 on
+every pair, and with the other two tests no null window is kept on any pair.
 
 Reported per pair (metres; shift = where a ground feature is in B minus where it is in A, east and
 north): windows kept / total; median, p90, max |shift|; the mean shift vector (a global offset);
@@ -30,7 +33,8 @@ pose solver sees as tilt or scale.
 
 Usage:
     nice -n 10 env MAPDB_THREADS=1 python tools/probe_misregistration.py \
-        [--data ../shared/data] [--out benchmarks/misregistration.md] [--png benchmarks/misregistration_levir1.png]
+        [--data ../shared/data] [--out benchmarks/misregistration.md]
+        [--png benchmarks/misregistration_levir1.png] [--window 128] [--only NAME]
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import platform
 import subprocess
 import sys
@@ -64,7 +69,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = REPO.parent / "shared" / "data"
 WINDOW = 128  # px at the working resolution: 64-70 m on LEVIR, 640 m on the 5 m NAIP copy
 SMOOTH_SIGMA = 1.0  # px, Gaussian before the gradient: keeps JPEG blocks and noise out of it
-MIN_RESPONSE = 0.15  # phase-correlation peak; above every null window (benchmarks/misregistration.md)
+MIN_RESPONSE = 0.15  # phase-correlation peak: above the null's p99 on every pair (see the docstring)
 MAX_SHIFT_FRAC = 1.0 / 8.0  # of the window: a shift well inside it
 FB_TOL_PX = 0.25  # |forward + backward| in px
 REFINE_ITERS = 4  # integer re-centrings of the other date's window
@@ -417,9 +422,8 @@ def machine() -> str:
                                 capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         commit = "?"
-    import os
-
-    return (f"nproc {os.cpu_count()}, {cpu}, one thread (MAPDB_THREADS={os.environ.get('MAPDB_THREADS', '-')}); "
+    threads = os.environ.get("MAPDB_THREADS", "unset")
+    return (f"nproc {os.cpu_count()}, {cpu}, one thread (MAPDB_THREADS={threads}); "
             f"opencv {cv2.__version__}, rasterio {rasterio.__version__}; commit {commit}")
 
 
