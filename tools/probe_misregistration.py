@@ -361,6 +361,15 @@ def summarise(field: Field, keep: np.ndarray, res_m: float, footprint_m: float) 
     near = footprint_pairs(field.centres[keep], field.window / 2.0, tol=0.01)
     if len(near):  # adjacent windows (half overlapping): how noisy one window's estimate is
         out["nb_median"] = _q(np.linalg.norm(en[near[:, 0]] - en[near[:, 1]], axis=1), 0.5)
+    # A frame's fix moves with the map under it: the mean of the field over a 4:3 footprint
+    # (the frames are 640 x 480) centred on each kept window, from at least 3 windows.
+    half = np.array([footprint_m / 2.0, footprint_m * 0.375])
+    inside = np.all(np.abs(xy[:, None] - xy[None]) <= half, axis=2)
+    counts = inside.sum(1)
+    means = (inside[..., None] * en[None]).sum(1) / counts[:, None]
+    fm = np.linalg.norm(means[counts >= 3], axis=1)
+    if len(fm):
+        out.update(frame_n=int(len(fm)), frame_median=_q(fm, 0.5), frame_p90=_q(fm, 0.9))
     pairs = footprint_pairs(field.centres[keep], footprint_m / res_m)
     if len(pairs):
         dd = np.linalg.norm(en[pairs[:, 0]] - en[pairs[:, 1]], axis=1)
@@ -440,8 +449,9 @@ def report(results: List[Tuple[str, Dict]], command: str, wall_s: float) -> str:
              "## Cross-date field", "",
              "| pair | grid | windows kept | median / p90 / max abs shift (m) | mean shift E, N (m)"
              " | spread after mean: RMS / p90 (m) | after affine: RMS (m) | adjacent windows: median"
-             " diff (m) | over footprint: median / p90 (m) [pairs] |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             " diff (m) | over footprint: median / p90 (m) [pairs] | field mean over a frame: abs"
+             " median / p90 (m) [frames] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in results:
         s = r["summary"]
         lines.append(
@@ -452,7 +462,8 @@ def report(results: List[Tuple[str, Dict]], command: str, wall_s: float) -> str:
             f" {_f(s.get('spread_rms'))} / {_f(s.get('spread_p90'))} | {_f(s.get('affine_rms'))} |"
             f" {_f(s.get('nb_median'))} |"
             f" {_f(s.get('fp_median'))} / {_f(s.get('fp_p90'))} over {r['footprint_m']:.0f} m"
-            f" [{s.get('fp_pairs', 0)}] |")
+            f" [{s.get('fp_pairs', 0)}] | {_f(s.get('frame_median'))} / {_f(s.get('frame_p90'))}"
+            f" [{s.get('frame_n', 0)}] |")
     lines += ["", "Same numbers in pixels of each grid: divide by the m/px column.", "",
               "## Same-date control and null", "",
               f"Control: A against A moved by ({CONTROL_SHIFT[0]}, {CONTROL_SHIFT[1]}) px (x east, "
@@ -514,7 +525,7 @@ def quiver_png(name: str, r: Dict, path: Path) -> bool:
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
     ax.set_title(f"{name}: B relative to A, arrows x10 (kept {int(keep.sum())} / {len(keep)})")
-    ax.legend(loc="lower right")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09))
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
