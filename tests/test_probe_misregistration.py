@@ -85,3 +85,43 @@ def test_rejects_unrelated_images(probe, make_geotiff):
     keep = r["keep"]
     assert len(keep) >= 50
     assert keep.sum() <= 0.05 * len(keep), (keep.sum(), len(keep))
+
+
+def test_per_frame_prediction_of_a_perfect_matcher(probe, make_geotiff, tmp_path):
+    """Frames rendered from B, fixed by a matcher that is exact on A: each fix is off by minus
+    the field, and the per-frame comparison must say the field explains the errors (slope 1,
+    no residual); fixes with the wrong sign must not."""
+    import csv
+
+    from mapdb import geo
+
+    rgb = rich_texture(384, 384, 7)
+    a = make_geotiff("a.tif", size=(384, 384), res=RES, origin=ORIGIN, data=rgb)
+    b = make_geotiff("b.tif", size=(384, 384), res=RES, origin=(ORIGIN[0] + 4 * RES, ORIGIN[1]),
+                     data=rgb)  # B's content 2 m east of A's
+    r = probe.probe_pair(a, b, window=64, control=False)
+    crs = r["crs_obj"]
+    cx = ORIGIN[0] + np.array([60.0, 90.0, 120.0])
+    cy = ORIGIN[1] - np.array([60.0, 100.0, 130.0])
+    lon, lat = geo.to_lonlat(cx, cy, crs)
+    flight = tmp_path / "flights" / "b-0123456789"
+    flight.mkdir(parents=True)
+    names = [f"frame_{i:05d}.jpg" for i in range(3)]
+    with open(flight / "flight.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["image", "alt_agl_m", "hfov_deg", "yaw_deg", "center_lat", "center_lon"])
+        for n, la, lo in zip(names, lat, lon):
+            w.writerow([n, 60.0, 60.0, 30.0, f"{la:.10f}", f"{lo:.10f}"])
+    for sign, name in ((-1.0, "exact.csv"), (1.0, "wrong.csv")):
+        flon, flat = geo.to_lonlat(cx + sign * 2.0, cy, crs)
+        with open(tmp_path / name, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["image", "status", "ground_lat", "ground_lon"])
+            for n, la, lo in zip(names, flat, flon):
+                w.writerow([n, "ok", f"{la:.10f}", f"{lo:.10f}"])
+    exact = probe.per_frame(r, tmp_path / "exact.csv", tmp_path / "flights", "b")
+    assert exact["n"] == 3 and exact["err"] == pytest.approx(2.0, abs=1e-3)
+    assert exact["pred"] == pytest.approx(2.0, abs=0.02)
+    assert exact["resid"] < 0.02 and exact["slope"] == pytest.approx(1.0, abs=0.01)
+    wrong = probe.per_frame(r, tmp_path / "wrong.csv", tmp_path / "flights", "b")
+    assert wrong["slope"] == pytest.approx(-1.0, abs=0.01) and wrong["resid"] > 3.9

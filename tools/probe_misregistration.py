@@ -29,12 +29,16 @@ Reported per pair (metres; shift = where a ground feature is in B minus where it
 north): windows kept / total; median, p90, max |shift|; the mean shift vector (a global offset);
 the spread after removing it and after removing a best-fit affine (local distortion); and the
 difference of shifts between kept windows one frame footprint apart (`footprint_m`), which is what a
-pose solver sees as tilt or scale.
+pose solver sees as tilt or scale; and the field's mean over a 4:3 frame footprint, which is what a
+perfect matcher's fix would be off by. With `--bench-out` (tools/benchmark.py's work folder, e.g.
+../main/out/benchmark) each benchmark frame's image-centre error is set against that prediction for
+its own footprint. The field is also re-measured at other window sizes (`--sensitivity-windows`).
 
 Usage:
     nice -n 10 env MAPDB_THREADS=1 python tools/probe_misregistration.py \
         [--data ../shared/data] [--out benchmarks/misregistration.md]
         [--png benchmarks/misregistration_levir1.png] [--window 128] [--only NAME]
+        [--bench-out ../main/out/benchmark] [--sensitivity-windows 64,96,192]
 """
 
 from __future__ import annotations
@@ -54,6 +58,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 import rasterio
+import rasterio.transform
 from affine import Affine
 from rasterio.enums import Resampling
 from rasterio.vrt import WarpedVRT
@@ -394,7 +399,8 @@ def probe_pair(path_a: Path, path_b: Path, window: int = WINDOW, footprint_m: fl
     imgs = load_pair(path_a, path_b, res)
     field = measure_field(imgs.a, imgs.b, imgs.valid, window)
     keep = field.kept()
-    out = dict(res_m=imgs.res_m, crs=geo.crs_name(imgs.crs), window=window,
+    out = dict(res_m=imgs.res_m, crs=geo.crs_name(imgs.crs), crs_obj=imgs.crs,
+               transform=imgs.transform, window=window,
                footprint_m=footprint_m, field=field, keep=keep,
                summary=summarise(field, keep, imgs.res_m, footprint_m))
     if control:
@@ -410,6 +416,96 @@ def probe_pair(path_a: Path, path_b: Path, window: int = WINDOW, footprint_m: fl
                            imgs.valid, window, estimator="cv2")
         out["control_cv2_stats"] = control_stats(cv, cv.kept(min_response=0.0), control_shift)
     return out
+
+
+# ------------------------------------------------------------------------------------------ per frame
+# The benchmark's flights over each pair (tools/benchmark.py's fixes files, mapdb default), for the
+# frame-by-frame comparison: (benchmark, fixes file stem, the B image the frames were rendered from).
+BENCH_FLIGHTS: Dict[str, List[Tuple[str, str, str]]] = {
+    "LEVIR test_1": [("levir-austin", "test-1", "test_1_B_EPSG4326"),
+                     ("levir-austin", "tilt10--att", "test_1_B_EPSG4326")],
+    "LEVIR test_2": [("levir-austin", "test-2", "test_2_B_EPSG4326"),
+                     ("levir-austin", "wobble2--att", "test_2_B_EPSG4326")],
+    "LEVIR test_3": [("levir-austin", "test-3", "test_3_B_EPSG4326"),
+                     ("levir-austin", "long-100", "test_3_B_EPSG4326")],
+    "LEVIR test_4": [("levir-austin", "test-4", "test_4_B_EPSG4326")],
+    "NAIP 2009 / 2012": [("naip-northdakota", "2012", "m_4709963_se_14_1_20120731"),
+                         ("naip-northdakota", "tilt5--att", "m_4709963_se_14_1_20120731")],
+    "NAIP 2009 / 2014": [("naip-northdakota", "2014", "m_4709963_se_14_1_20140720"),
+                         ("naip-northdakota", "long-100", "m_4709963_se_14_1_20140720")],
+}
+FIXES_METHOD = "mapdb-default--track"
+
+
+def _slug(text: str) -> str:  # as tools/benchmark.py names its flight folders
+    return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-")
+
+
+def _rows(path: Path) -> List[Dict[str, str]]:
+    import csv
+
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _xy(rows: List[Dict[str, str]], lat: str, lon: str, crs) -> np.ndarray:
+    x, y = geo.from_lonlat(np.array([float(r[lon]) for r in rows]),
+                           np.array([float(r[lat]) for r in rows]), crs)
+    return np.column_stack([x, y])
+
+
+def frame_errors(fixes: Path, flights: Path, source_stem: str, crs):
+    """(truth rows, image-centre error vectors (N, 2) m east/north, true centres (N, 2)) of the
+    `ok` fixes, against the flight folder (among tools/benchmark.py's renderings of
+    `source_stem`) with the same frames whose truth lies nearest the fixes."""
+    fx = [r for r in _rows(fixes) if r["status"] == "ok"]
+    if not fx:
+        return None
+    best = None
+    for csv_path in sorted(flights.glob(f"{_slug(source_stem)}-*/flight.csv")):
+        truth = {r["image"]: r for r in _rows(csv_path)}
+        if not all(r["image"] in truth for r in fx):
+            continue
+        t = [truth[r["image"]] for r in fx]
+        e = _xy(fx, "ground_lat", "ground_lon", crs) - _xy(t, "center_lat", "center_lon", crs)
+        score = float(np.median(np.linalg.norm(e, axis=1)))
+        if best is None or score < best[0]:
+            best = (score, t, e, _xy(t, "center_lat", "center_lon", crs))
+    return None if best is None else best[1:]
+
+
+def per_frame(r: Dict, fixes: Path, flights: Path, source_stem: str) -> Optional[Dict]:
+    """The fix error each frame would have if the matcher were perfect: minus the field's mean
+    over the frame's footprint (the frame's content sits in the pack's map displaced by -shift),
+    against the frame's actual image-centre error."""
+    got = frame_errors(fixes, flights, source_stem, r["crs_obj"])
+    if got is None:
+        return None
+    truth, err, centres = got
+    f, keep = r["field"], r["keep"]
+    t: Affine = r["transform"]
+    wx, wy = rasterio.transform.xy(t, f.centres[keep, 1], f.centres[keep, 0], offset="center")
+    wxy = np.column_stack([np.asarray(wx, float), np.asarray(wy, float)])
+    en = f.fwd[keep] * np.array([1.0, -1.0]) * r["res_m"]
+    pred, e_used = [], []
+    for row, e, c in zip(truth, err, centres):
+        width = 2.0 * float(row["alt_agl_m"]) * math.tan(math.radians(float(row["hfov_deg"])) / 2)
+        yaw = math.radians(float(row["yaw_deg"]))
+        d = wxy - c
+        along = d[:, 0] * math.sin(yaw) + d[:, 1] * math.cos(yaw)
+        across = d[:, 0] * math.cos(yaw) - d[:, 1] * math.sin(yaw)
+        sel = (np.abs(across) <= width / 2) & (np.abs(along) <= 0.375 * width)  # 640 x 480
+        if sel.sum() >= 2:
+            pred.append(-en[sel].mean(axis=0))
+            e_used.append(e)
+    if not pred:
+        return dict(n=0, ok=len(err))
+    p, e = np.array(pred), np.array(e_used)
+    return dict(n=len(p), ok=len(err), err=_q(np.linalg.norm(e, axis=1), 0.5),
+                pred=_q(np.linalg.norm(p, axis=1), 0.5),
+                resid=_q(np.linalg.norm(e - p, axis=1), 0.5),
+                slope=float(np.sum(e * p) / max(np.sum(p * p), 1e-12)),
+                better=float(np.mean(np.linalg.norm(e - p, axis=1) < np.linalg.norm(e, axis=1))))
 
 
 # ------------------------------------------------------------------------------------------ report
@@ -436,7 +532,9 @@ def machine() -> str:
             f"opencv {cv2.__version__}, rasterio {rasterio.__version__}; commit {commit}")
 
 
-def report(results: List[Tuple[str, Dict]], command: str, wall_s: float) -> str:
+def report(results: List[Tuple[str, Dict]], command: str, wall_s: float,
+           frames: Optional[List[Tuple[str, str, Dict]]] = None, frames_note: str = "",
+           sens: Optional[list] = None) -> str:
     lines = ["# Cross-date misregistration of the benchmark's map pairs", "",
              "Measured directly on the GeoTIFFs by `tools/probe_misregistration.py` (no mapdb query"
              " involved); method in the tool's docstring.", "",
@@ -497,6 +595,38 @@ def report(results: List[Tuple[str, Dict]], command: str, wall_s: float) -> str:
             s = summarise(r["field"], r["field"].kept(min_response=t), r["res_m"], r["footprint_m"])
             cells.append(f"{_f(s.get('median'))} / {_f(s.get('p90'))} ({s['kept']})")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if frames:
+        lines += ["", "## Per benchmark frame", "",
+                  "Each benchmark frame's image-centre error (fix minus truth, mapdb default) against"
+                  " the error a perfect matcher would make: minus the field's mean over the frame's "
+                  "footprint (kept windows inside it, at least 2). residual = |error - predicted|;"
+                  " slope: least-squares k in error = k x predicted (1: the field explains the "
+                  "error's direction and size; 0: unrelated). " + frames_note, "",
+                  "| pair | flight | frames (of ok fixes) | error median (m) | predicted median (m) |"
+                  " residual median (m) | slope | frames the prediction brings closer |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for name, flight, s in frames:
+            if not s.get("n"):
+                lines.append(f"| {name} | {flight} | 0 ({s.get('ok', 0)}) | - | - | - | - | - |")
+                continue
+            lines.append(f"| {name} | {flight} | {s['n']} ({s['ok']}) | {_f(s['err'])} |"
+                         f" {_f(s['pred'])} | {_f(s['resid'])} | {_f(s['slope'])} |"
+                         f" {_f(s['better'])} |")
+    if sens:
+        lines += ["", "## Sensitivity to the window size", "",
+                  "The same probe at other window sizes (no controls); per frame: the pair's first "
+                  "flight above.", "",
+                  "| pair | window | windows kept | median / p90 abs shift (m) | mean shift E, N (m) |"
+                  " field mean over a frame: median (m) | per frame: flight, residual median (m),"
+                  " slope |", "|---|---|---|---|---|---|---|"]
+        for name, w, res_m, s, pf in sorted(sens, key=lambda t: (t[0], t[1])):
+            frame = "-"
+            if pf is not None and pf[1] and pf[1].get("n"):
+                frame = f"{pf[0]}: {_f(pf[1]['resid'])}, {_f(pf[1]['slope'])} ({pf[1]['n']} frames)"
+            lines.append(f"| {name} | {w} px = {w * res_m:.0f} m | {s['kept']} / {s['n']} |"
+                         f" {_f(s.get('median'))} / {_f(s.get('p90'))} |"
+                         f" {_f(s.get('mean_e'))}, {_f(s.get('mean_n'))} |"
+                         f" {_f(s.get('frame_median'))} | {frame} |")
     return "\n".join(lines) + "\n"
 
 
@@ -539,6 +669,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "misregistration.md")
     ap.add_argument("--png", type=Path, default=REPO / "benchmarks" / "misregistration_levir1.png")
     ap.add_argument("--only", default=None, help="run only pairs whose name contains this")
+    ap.add_argument("--sensitivity-windows", default="64,96,192",
+                    help="other window sizes (px, comma-separated) to report beside --window")
+    ap.add_argument("--bench-out", type=Path, default=REPO / "out" / "benchmark",
+                    help="tools/benchmark.py's work folder: compare with its fixes frame by frame")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     cv2.setNumThreads(1)
@@ -560,13 +694,38 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                     s.get("p90", float("nan")), s.get("mean_e", float("nan")),
                     s.get("mean_n", float("nan")), c["median"], c["p90"], c["kept"], c["n"],
                     r["null_kept"], float(r["null"].response.max()), time.time() - t1)
+        r["paths"] = (pa, pb, fp)
         results.append((name, r))
     if not results:
         logger.error("no pair found under %s", args.data)
         return 1
+    frames, stamps = [], []
+    for name, r in results:
+        for bench, stem, source in BENCH_FLIGHTS.get(name, []):
+            fixes = args.bench_out / bench / "fixes" / FIXES_METHOD / f"{stem}.csv"
+            if not fixes.is_file():
+                continue
+            s = per_frame(r, fixes, args.bench_out / "flights", source)
+            if s is not None:
+                frames.append((name, stem, s))
+                stamps.append(fixes.stat().st_mtime)
+    sens = []  # the field and the per-frame comparison at other window sizes
+    for w in [args.window] + [int(v) for v in args.sensitivity_windows.split(",") if v.strip()]:
+        for name, r in results:
+            pa, pb, fp = r["paths"]
+            rw = r if w == args.window else probe_pair(pa, pb, w, fp, control=False)
+            pf = None
+            for bench, stem, source in BENCH_FLIGHTS.get(name, [])[:1]:
+                fixes = args.bench_out / bench / "fixes" / FIXES_METHOD / f"{stem}.csv"
+                if fixes.is_file():
+                    pf = (stem, per_frame(rw, fixes, args.bench_out / "flights", source))
+            sens.append((name, w, rw["res_m"], rw["summary"], pf))
+    stamp = lambda t, f: time.strftime(f, time.gmtime(t))  # noqa: E731
+    note = (f"Fixes from `{args.bench_out}`, written {stamp(min(stamps), '%Y-%m-%d %H:%M')}-"
+            f"{stamp(max(stamps), '%H:%M')} UTC." if stamps else "")
     command = "python tools/probe_misregistration.py " + " ".join(argv if argv is not None
                                                                   else sys.argv[1:])
-    md = report(results, command.strip(), time.time() - t0)
+    md = report(results, command.strip(), time.time() - t0, frames, note, sens)
     if args.png and results[0][0].startswith("LEVIR") and quiver_png(*results[0], args.png):
         md += f"\n![{results[0][0]} field]({args.png.name})\n"
     # Keep the hand-written reading of an earlier run.
