@@ -667,7 +667,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--window", type=int, default=WINDOW)
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "misregistration.md")
-    ap.add_argument("--png", type=Path, default=REPO / "benchmarks" / "misregistration_levir1.png")
+    ap.add_argument("--png", default=str(REPO / "benchmarks" / "misregistration_levir1.png"),
+                    help="quiver plot of the first LEVIR pair ('' for none)")
     ap.add_argument("--only", default=None, help="run only pairs whose name contains this")
     ap.add_argument("--sensitivity-windows", default="64,96,192",
                     help="other window sizes (px, comma-separated) to report beside --window")
@@ -726,8 +727,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     command = "python tools/probe_misregistration.py " + " ".join(argv if argv is not None
                                                                   else sys.argv[1:])
     md = report(results, command.strip(), time.time() - t0, frames, note, sens)
-    if args.png and results[0][0].startswith("LEVIR") and quiver_png(*results[0], args.png):
-        md += f"\n![{results[0][0]} field]({args.png.name})\n"
+    png = Path(args.png) if args.png else None
+    if png and results[0][0].startswith("LEVIR") and quiver_png(*results[0], png):
+        md += f"\n![{results[0][0]} field]({png.name})\n"
     # Keep the hand-written reading of an earlier run.
     if args.out.is_file():
         old = args.out.read_text()
