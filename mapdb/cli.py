@@ -566,6 +566,10 @@ def _messages(text: str) -> tuple:
               help="Heading of the image top relative to the vehicle's nose, degrees clockwise.")
 @click.option("--no-priors", is_flag=True, help="Do not use the autopilot's attitude and "
               "altitude as frame priors.")
+@click.option("--autopilot-prior", "autopilot_prior_m", type=Bounded(0, 1e6, min_open=True),
+              default=None, metavar="SIGMA_M", help="Also search each frame near the autopilot's "
+              "own position estimate (GLOBAL_POSITION_INT), trusted to SIGMA_M: its dead "
+              "reckoning's drift.")
 @click.option("--nmea", default=None, help="Also send NMEA GGA + RMC: udp:HOST:PORT or a serial "
               "port /dev/ttyUSB0[:BAUD].")
 @click.option("--srt", type=click.Path(path_type=Path), default=None,
@@ -611,7 +615,7 @@ def _messages(text: str) -> tuple:
 def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
             mavlink_messages, mavlink_frame, mavlink_sysid, origin_text, ground_amsl,
             gps_satellites, mount,
-            camera_yaw, no_priors, nmea, srt, log_path, time_offset, hfov, focal_px, camera_file,
+            camera_yaw, no_priors, autopilot_prior_m, nmea, srt, log_path, time_offset, hfov, focal_px, camera_file,
             alt_m, existing, keep_all, idle_stop_s, max_frames, top_k, weights, conf_text, profile,
             independent, prior_text, threads, device, overwrite):
     """Localize frames as they arrive from SOURCE and send each fix on (MAVLink, NMEA).
@@ -636,12 +640,18 @@ def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
     _conf_file(conf_text, {"--fixes": fixes, "--geojson": geojson, "--kml": kml, "--gpx": gpx,
                            "--stats": stats_path})
     conf = QueryConf.from_dict({**_conf_option(conf_text), **options})
+    if autopilot_prior_m is not None and (mavlink_address is None or no_priors):
+        from mapdb.errors import InputError
+
+        raise InputError("--autopilot-prior reads the autopilot's position over --mavlink: give "
+                         "--mavlink, and not --no-priors")
     mav = None
     if mavlink_address is not None:
         mav = MavlinkOptions(mavlink_address, messages=_messages(mavlink_messages),
                              frame=mavlink_frame, sysid=mavlink_sysid,
                              origin=_latlon_alt(origin_text), mount=mount,
-                             camera_yaw_deg=camera_yaw, priors=not no_priors)
+                             camera_yaw_deg=camera_yaw, priors=not no_priors,
+                             position_prior_m=autopilot_prior_m)
     result = run_live(
         pack, source, conf=conf, camera=CameraOptions(hfov, focal_px, camera_file, alt_m),
         srt=srt, log=log_path, time_offset_s=time_offset, mavlink=mav, nmea=nmea,

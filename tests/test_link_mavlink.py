@@ -240,6 +240,10 @@ def test_autopilot_messages_come_back_as_priors(receiver):
         assert f.yaw_deg == pytest.approx(260.0) and f.alt_agl_m == pytest.approx(118.4)
         fixed = fill(lf.frame, lf, [autopilot_priors(link.telemetry, mount="fixed")])
         assert (fixed.roll_deg, fixed.pitch_deg) == pytest.approx((-2.0, -3.0), abs=0.01)
+        assert f.prior_lat is None  # its position is a prior only when asked for
+        near = fill(lf.frame, lf, [autopilot_priors(link.telemetry, position_sigma_m=150.0)])
+        assert (near.prior_lat, near.prior_lon, near.prior_sigma_m) == pytest.approx(
+            (48.8444855, 14.3956054, 150.0))
         assert link.autopilot == (1, 1)
         assert link.autopilot_origin == pytest.approx((48.8435, 14.395, 410.0))
         d = link.gps_offset_m(a_fix(), time.time())

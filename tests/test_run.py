@@ -227,6 +227,8 @@ def test_bad_link_inputs_are_one_line(scene, tmp_path):
     r = cli_run("-q", "run", pack, "--source", flight, "--mavlink", "udpout:127.0.0.1:1",
                 "--mavlink-message", "gps_input,odometr")
     assert "choose from" in one_error_line(r)
+    r = cli_run("-q", "run", pack, "--source", flight, "--autopilot-prior", 100)
+    assert "--autopilot-prior" in one_error_line(r)
     r = cli_run("-q", "run", pack, "--source", flight, "--prior", "10,10,100")
     assert "lies outside the pack" in one_error_line(r)
     r = cli_run("-q", "run", pack, "--source", flight, "--prior", "10,10,0")  # a usage error

@@ -226,8 +226,9 @@ def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], 
         loc = Localizer(pack, conf, device=device)
         loc.set_start(prior)
         if outs.mav is not None and mavlink.priors:
-            chain.append(prior_sources.autopilot_priors(outs.mav.telemetry, mavlink.mount,
-                                                        mavlink.camera_yaw_deg))
+            chain.append(prior_sources.autopilot_priors(
+                outs.mav.telemetry, mavlink.mount, mavlink.camera_yaw_deg,
+                position_sigma_m=mavlink.position_prior_m))
         chain.append(prior_sources.constant_priors(alt_agl_m=camera.alt_m))
         logger.info("live: %s -> %s", src.name, pack)
         fixes, records, times, slot, interrupted, error = _loop(loc, src, outs, chain, camera,

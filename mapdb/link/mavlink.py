@@ -92,6 +92,7 @@ class MavlinkOptions:
     unknown_accuracy_m: float = 25.0  # horizontal accuracy sent for a fix without covariance
     satellites: int = NOMINAL_SATELLITES  # GPS_INPUT.satellites_visible (mapdb sees none)
     priors: bool = True  # the autopilot's attitude / altitude become the frames' priors
+    position_prior_m: Optional[float] = None  # and its position, a search prior of this sigma
 
     def __post_init__(self) -> None:
         bad = [m for m in self.messages if m not in MESSAGES]
@@ -473,7 +474,8 @@ class MavlinkLink:
                                  "yaw_deg": math.degrees(msg.yaw) % 360.0})
         elif kind == "GLOBAL_POSITION_INT":
             buf.add("altitude", {"relative_alt_m": msg.relative_alt / 1000.0,
-                                 "alt_amsl_m": msg.alt / 1000.0})
+                                 "alt_amsl_m": msg.alt / 1000.0, "lat": msg.lat / 1e7,
+                                 "lon": msg.lon / 1e7})
         elif kind == "GPS_RAW_INT" and msg.fix_type >= 3:
             buf.add("gps", {"lat": msg.lat / 1e7, "lon": msg.lon / 1e7, "fix_type": msg.fix_type})
         elif kind == "GPS_GLOBAL_ORIGIN":

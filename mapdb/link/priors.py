@@ -12,6 +12,10 @@ what is still unknown. Sources today:
   capture time (the companion's UTC clock), through the log's GPS-to-UTC offset;
 - the autopilot over MAVLink (`TelemetryBuffer` + `autopilot_priors`): ATTITUDE and
   GLOBAL_POSITION_INT.relative_alt, nearest in time to the capture, at most `max_age_s` away;
+  opt-in (`position_sigma_m`, `--autopilot-prior`), its position estimate too, as the frame's
+  search prior (prior_lat / prior_lon / prior_sigma_m): without GNSS that is the autopilot's
+  inertial dead reckoning (fed by mapdb's own fixes, if it fuses them), trusted to the sigma
+  the user gives, since GLOBAL_POSITION_INT carries none;
 - fixed options (`--alt`): `constant_priors`.
 Ground truth in a telemetry file (its GPS) is never a prior.
 
@@ -119,8 +123,10 @@ def body_attitude(yaw_deg: float, roll_deg: float, pitch_deg: float,
 
 
 def autopilot_priors(buf: TelemetryBuffer, mount: str = "gimbal", camera_yaw_deg: float = 0.0,
-                     max_age_s: float = MAX_AGE_S) -> PriorFn:
-    """A prior source from the autopilot's telemetry in `buf` (see the module docstring)."""
+                     max_age_s: float = MAX_AGE_S,
+                     position_sigma_m: Optional[float] = None) -> PriorFn:
+    """A prior source from the autopilot's telemetry in `buf` (see the module docstring);
+    `position_sigma_m`: also its position estimate, as a search prior of that 1-sigma."""
 
     def prior(lf) -> dict:
         out: dict = {}
@@ -131,6 +137,9 @@ def autopilot_priors(buf: TelemetryBuffer, mount: str = "gimbal", camera_yaw_deg
         alt = buf.at("altitude", lf.capture_s, max_age_s)
         if alt is not None and alt["relative_alt_m"] > 0:  # height above home ~ above the map
             out["alt_agl_m"] = alt["relative_alt_m"]
+        if position_sigma_m is not None and alt is not None and alt.get("lat") is not None \
+                and (alt["lat"], alt["lon"]) != (0.0, 0.0):  # 0, 0: the autopilot has no position
+            out.update(prior_lat=alt["lat"], prior_lon=alt["lon"], prior_sigma_m=position_sigma_m)
         return out
 
     return prior
