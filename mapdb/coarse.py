@@ -350,6 +350,20 @@ def _as_map(f: torch.Tensor, name: str) -> torch.Tensor:
     return f
 
 
+def pool_cells(f: torch.Tensor, k: int) -> torch.Tensor:
+    """(C, h, w) or (1, C, h, w) features averaged over k x k cells (a partial block at the
+    bottom / right edge averages what it has): the grid a head trained on coarser cells expects."""
+    if k <= 1:
+        return f
+    x = _as_map(f, "f").float()
+    return F.avg_pool2d(x, k, ceil_mode=True, count_include_pad=False)
+
+
+def unpool_cell(rc: Tuple[float, float], k: int) -> Tuple[float, float]:
+    """A (row, col) of the k-pooled grid in the original cells (cell centres align)."""
+    return tuple((v + 0.5) * k - 0.5 for v in rc)
+
+
 @torch.no_grad()
 def coarse_match(fa: torch.Tensor, fb: torch.Tensor, head: Optional[torch.nn.Module] = None,
                  radius: int = 1, region_cells: Optional[Tuple[int, int]] = None,

@@ -200,6 +200,21 @@ def test_coarse_match_finds_shift():
     assert coarse.cell_to_px(r["center_b"], 16) == pytest.approx((16 * 15, 16 * 11), abs=6)
 
 
+def test_pooled_cells_keep_the_frame_centre():
+    """The trained head runs on 2x2-pooled cells (its training grid): the centre found there,
+    mapped back, is the full grid's."""
+    g = torch.Generator().manual_seed(21)
+    fb = torch.randn(64, 32, 32, generator=g)
+    fa = fb[:, 8:32, 4:28].clone()  # frame = a tile crop: its centre (11.5, 11.5) at (19.5, 15.5)
+    pa, pb = coarse.pool_cells(fa, 2), coarse.pool_cells(fb, 2)
+    assert pa.shape == (1, 64, 12, 12) and pb.shape == (1, 64, 16, 16)
+    assert torch.allclose(pa[0, :, 0, 0], fa[:, :2, :2].mean(dim=(1, 2)), atol=1e-6)
+    assert coarse.pool_cells(torch.ones(8, 5, 5), 2)[0, 0, 2, 2] == 1.0  # partial edge blocks
+    r = coarse.coarse_match(pa, pb)
+    assert coarse.unpool_cell(r["center_b"], 2) == pytest.approx((19.5, 15.5), abs=0.3)
+    assert coarse.pool_cells(fa, 1) is fa and coarse.unpool_cell((3.0, 4.0), 1) == (3.0, 4.0)
+
+
 def test_coarse_match_with_head_is_well_formed():
     torch.manual_seed(8)
     fa, fb = shifted_maps(ha=6, wa=6, hb=9, wb=9, shift=(2, 1))

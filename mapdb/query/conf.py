@@ -31,6 +31,9 @@ class QueryConf(Conf):
                          "tile)", choices=("sascm", "none"))
     head: Optional[Path] = option(None, "trained SASCM 4D-conv head weights; None = "
                                   "training-free SoftMNN")
+    head_pool: int = option(2, "cells averaged per side before the trained head: the shipped "
+                            "head learned on 12x12 frame / 16x16 tile grids, half the query's, "
+                            "and the 4D convolutions cost 2^4 x less per halving", min=1, max=4)
     matcher: str = option("xfeat", "fine matcher: 'xfeat' (mutual NN), 'lighterglue', or 'sift' "
                           "(the classical baseline)", choices=("xfeat", "lighterglue", "sift"))
     fine_weights: Optional[Path] = option(None, "fine-tuned XFeat weights (`mapdb train fine`) "

@@ -229,10 +229,12 @@ class Verifier:
             return whole
         s = self.stride
         tdense = self.tiles.dense(cand.tile).astype(np.float32)
-        cm = coarse.coarse_match(_chw(q.dense), _chw(tdense), head=self.head)
+        fa, fb = _chw(q.dense), _chw(tdense)
+        k = self.conf.head_pool if self.head is not None else 1
+        cm = coarse.coarse_match(coarse.pool_cells(fa, k), coarse.pool_cells(fb, k), head=self.head)
         if cm.get("center_b") is None or cm.get("support", 0) <= 0:
             return whole
-        r, col = cm["center_b"]
+        r, col = coarse.unpool_cell(cm["center_b"], k)
         ox, oy, side = q.box
         # centre of the frame crop's cell grid -> where the frame centre lands
         cy = (r + 0.5) * s + (prep.center[1] - oy - q.dense.shape[0] * s / 2)
