@@ -25,6 +25,20 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
+def cpu_model() -> str:
+    """The processor's model name (for benchmark records), '' when the system does not say."""
+    import platform
+
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or ""
+
+
 def default_threads() -> int:
     env = os.environ.get("MAPDB_THREADS")
     if env and env.isdigit() and int(env) > 0:

@@ -90,6 +90,20 @@ def restore_mapdb_logger():
     lg.handlers[:], lg.level = handlers, level
 
 
+def load_tool(name: str):
+    """tools/NAME.py imported as a module (tools are scripts, not a package); returns it and
+    registers it in sys.modules (its dataclasses look their module up while it executes)."""
+    import importlib.util
+    import sys
+
+    path = Path(__file__).resolve().parents[1] / "tools" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"mapdb_tool_{name}", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def cli_run(*args):
     """Invoke the `mapdb` CLI in-process; exceptions propagate so a crash is a test failure."""
     from click.testing import CliRunner

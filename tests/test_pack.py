@@ -540,13 +540,9 @@ def test_new_index_kinds_make_packs_that_verify(tmp_path, kind):
 
 @pytest.fixture
 def big_tool():
-    import importlib.util
+    from conftest import load_tool
 
-    tool = Path(__file__).resolve().parents[1] / "tools" / "make_big_pack.py"
-    spec = importlib.util.spec_from_file_location("mapdb_make_big_pack", tool)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("make_big_pack")
 
 
 def test_make_big_pack_copies_the_source_then_adds_distractors(tmp_path, built, big_tool,

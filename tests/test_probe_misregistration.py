@@ -4,28 +4,22 @@ georeference in metres with the right sign, and keeps few windows of two unrelat
 
 from __future__ import annotations
 
-import importlib.util
 import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-from conftest import texture
+from conftest import load_tool, texture
 
-TOOL = Path(__file__).resolve().parents[1] / "tools" / "probe_misregistration.py"
 RES = 0.5
 ORIGIN = (500000.0, 5000000.0)
 
 
 @pytest.fixture(scope="module")
 def probe():
-    spec = importlib.util.spec_from_file_location("mapdb_probe_misregistration_tool", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up while the file executes
-    spec.loader.exec_module(mod)
+    mod = load_tool("probe_misregistration")
     yield mod
-    sys.modules.pop(spec.name, None)
+    sys.modules.pop(mod.__name__, None)
 
 
 def rich_texture(h: int, w: int, seed: int) -> np.ndarray:

@@ -4,7 +4,6 @@ ray-terrain intersection, and poses over relief end to end."""
 from __future__ import annotations
 
 import csv
-import math
 from pathlib import Path
 
 import numpy as np

@@ -480,14 +480,9 @@ def machine_info(threads: Optional[int], device: str) -> dict:
 
     from mapdb import __version__
 
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from mapdb.threads import cpu_model
+
+    cpu = cpu_model()
     commit = None
     try:  # read-only: which code produced the numbers
         commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],

@@ -47,7 +47,6 @@ import argparse
 import logging
 import math
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -514,14 +513,9 @@ def _f(x, nd=2) -> str:
 
 
 def machine() -> str:
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from mapdb.threads import cpu_model
+
+    cpu = cpu_model()
     try:
         commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
                                 capture_output=True, text=True, check=True).stdout.strip()

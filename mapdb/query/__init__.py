@@ -14,7 +14,6 @@ goes (`output`).
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from contextlib import contextmanager

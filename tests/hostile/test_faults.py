@@ -22,7 +22,7 @@ import h5py
 import numpy as np
 import pytest
 
-from .conftest import ROOT, cli, error_line, frames_of, mapdb_process, process_error_line
+from .conftest import ROOT, cli, frames_of, mapdb_process, process_error_line
 
 QUERY_CONF = '{"retrieval_only": true}'  # the fastest real query: the stream, not the matching
 N_FRAMES = 40
