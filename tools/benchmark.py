@@ -61,6 +61,9 @@ METHODS: dict[str, tuple[str, dict]] = {
     # #11: the head `mapdb train sascm` shipped (mapdb/weights/sascm_head.md), else as top-k
     "mapdb full + trained SASCM": ("trained-sascm",
                                    {"head": str(REPO / "mapdb" / "weights" / "sascm_head.pt"), **IND}),
+    # ... on the query's full coarse grid (no pooling: 2^4 x the work), to see what pooling costs
+    "mapdb full + trained SASCM, full grid": ("trained-sascm-full", {
+        "head": str(REPO / "mapdb" / "weights" / "sascm_head.pt"), "head_pool": 1, **IND}),
     # #11: XFeat fine-tuned by `mapdb train fine`: $MAPDB_FINE_WEIGHTS (nothing ships yet)
     "mapdb full + fine-tuned XFeat": ("fine-tuned",
                                       {"fine_weights": os.environ.get("MAPDB_FINE_WEIGHTS", str(
