@@ -566,6 +566,9 @@ def _messages(text: str) -> tuple:
               help="Heading of the image top relative to the vehicle's nose, degrees clockwise.")
 @click.option("--no-priors", is_flag=True, help="Do not use the autopilot's attitude and "
               "altitude as frame priors.")
+@click.option("--no-stream-request", is_flag=True, help="Do not ask the autopilot for ATTITUDE, "
+              "GLOBAL_POSITION_INT and GPS_RAW_INT (MAV_CMD_SET_MESSAGE_INTERVAL): it already "
+              "streams them on this link.")
 @click.option("--autopilot-prior", "autopilot_prior_m", type=Bounded(0, 1e6, min_open=True),
               default=None, metavar="SIGMA_M", help="Also search each frame near the autopilot's "
               "own position estimate (GLOBAL_POSITION_INT), trusted to SIGMA_M: its dead "
@@ -615,7 +618,7 @@ def _messages(text: str) -> tuple:
 def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
             mavlink_messages, mavlink_frame, mavlink_sysid, origin_text, ground_amsl,
             gps_satellites, mount,
-            camera_yaw, no_priors, autopilot_prior_m, nmea, srt, log_path, time_offset, hfov, focal_px, camera_file,
+            camera_yaw, no_priors, no_stream_request, autopilot_prior_m, nmea, srt, log_path, time_offset, hfov, focal_px, camera_file,
             alt_m, existing, keep_all, idle_stop_s, max_frames, top_k, weights, conf_text, profile,
             independent, prior_text, threads, device, overwrite):
     """Localize frames as they arrive from SOURCE and send each fix on (MAVLink, NMEA).
@@ -651,7 +654,8 @@ def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
                              frame=mavlink_frame, sysid=mavlink_sysid,
                              origin=_latlon_alt(origin_text), mount=mount,
                              camera_yaw_deg=camera_yaw, priors=not no_priors,
-                             position_prior_m=autopilot_prior_m)
+                             position_prior_m=autopilot_prior_m,
+                             request_streams=not no_stream_request)
     result = run_live(
         pack, source, conf=conf, camera=CameraOptions(hfov, focal_px, camera_file, alt_m),
         srt=srt, log=log_path, time_offset_s=time_offset, mavlink=mav, nmea=nmea,

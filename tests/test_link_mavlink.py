@@ -367,3 +367,13 @@ def test_the_autopilot_is_asked_for_what_mapdb_reads_back(receiver):
         assert wait_for(lambda: link.missing_streams() == [])
     finally:
         link.close()
+    quiet = MavlinkLink(MavlinkOptions(f"udpout:127.0.0.1:{receiver.port}", request_streams=False))
+    try:
+        end = time.time() + 5
+        while time.time() < end and quiet.autopilot is None:
+            receiver.conn.recv_match(blocking=True, timeout=0.2)  # learns the new link's address
+            receiver.conn.mav.heartbeat_send(m.MAV_TYPE_FIXED_WING, m.MAV_AUTOPILOT_PX4, 0, 0, 4)
+        assert wait_for(lambda: quiet.autopilot is not None)
+        assert quiet.missing_streams() and quiet._requests == 0  # told not to ask
+    finally:
+        quiet.close()

@@ -93,6 +93,7 @@ class MavlinkOptions:
     satellites: int = NOMINAL_SATELLITES  # GPS_INPUT.satellites_visible (mapdb sees none)
     priors: bool = True  # the autopilot's attitude / altitude become the frames' priors
     position_prior_m: Optional[float] = None  # and its position, a search prior of this sigma
+    request_streams: bool = True  # ask the autopilot for the telemetry read back
 
     def __post_init__(self) -> None:
         bad = [m for m in self.messages if m not in MESSAGES]
@@ -427,8 +428,8 @@ class MavlinkLink:
         times in all."""
         missing = self.missing_streams()
         now = time.monotonic()
-        if (not missing or self._requests >= REQUEST_TRIES or self.autopilot is None
-                or now - self._requested_at < REQUEST_EVERY_S):
+        if (not self.opts.request_streams or not missing or self._requests >= REQUEST_TRIES
+                or self.autopilot is None or now - self._requested_at < REQUEST_EVERY_S):
             return
         self._requests, self._requested_at = self._requests + 1, now
         m, (sysid, compid) = self._m, self.autopilot
