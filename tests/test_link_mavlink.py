@@ -310,8 +310,11 @@ def test_gps_altitude_sources_in_order():
     bare = MavlinkOptions("udpout:127.0.0.1:14550")
     assert gps_altitude(fix, bare, 515.5) == (515.5, "the autopilot's own altitude")
     assert gps_altitude(a_fix(alt_m=None), opts, 515.5)[0] == 515.5  # the fix has no height
-    assert gps_altitude(fix, bare, None) == (None, "none")
-    assert gps_altitude(fix, bare, float("nan")) == (None, "none")
+    assert gps_altitude(fix, bare, None) == (None, None)
+    assert gps_altitude(fix, bare, float("nan")) == (None, None)
+    for bad in (dict(satellites=300), dict(position_prior_m=0.0)):
+        with pytest.raises(LinkError):
+            MavlinkOptions("udpout:127.0.0.1:14550", **bad)
 
 
 def wait_for(cond, timeout: float = 5.0) -> bool:

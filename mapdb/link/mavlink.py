@@ -102,6 +102,10 @@ class MavlinkOptions:
                             f"{', '.join(MESSAGES)}")
         if self.frame not in FRAMES:
             raise LinkError(f"MAVLink frame {self.frame!r}: choose 'frd' or 'ned'")
+        if not 0 <= self.satellites <= 255:  # a uint8 on the wire
+            raise LinkError(f"--gps-satellites {self.satellites}: give 0-255")
+        if self.position_prior_m is not None and not self.position_prior_m > 0:
+            raise LinkError(f"--autopilot-prior {self.position_prior_m}: give a sigma in metres > 0")
 
 
 # -- pure math -----------------------------------------------------------------------------------
@@ -145,14 +149,15 @@ def vehicle_attitude(fix: Fix, opts: MavlinkOptions) -> Optional[tuple[float, fl
 
 
 def gps_altitude(fix: Fix, opts: MavlinkOptions,
-                 autopilot_amsl_m: Optional[float] = None) -> tuple[Optional[float], str]:
-    """(GPS_INPUT altitude AMSL m or None, where it came from): the map surface's height plus
-    the fix's height above it, else the autopilot's own altitude at the capture time."""
+                 autopilot_amsl_m: Optional[float] = None) -> tuple[Optional[float], Optional[str]]:
+    """(GPS_INPUT altitude AMSL m, where it came from), (None, None) without one: the map
+    surface's height plus the fix's height above it, else the autopilot's own altitude at the
+    capture time."""
     if opts.ground_amsl_m is not None and fix.alt_m is not None:
         return opts.ground_amsl_m + fix.alt_m, "the map surface + the fix's height"
     if autopilot_amsl_m is not None and math.isfinite(autopilot_amsl_m):
         return float(autopilot_amsl_m), "the autopilot's own altitude"
-    return None, "none"
+    return None, None
 
 
 def gps_input_fields(fix: Fix, capture_s: float, opts: MavlinkOptions,
@@ -332,6 +337,7 @@ class MavlinkLink:
         self._requests, self._requested_at = 0, -REQUEST_EVERY_S
         self.heard: set[str] = set()  # message types heard from other systems
         self._alt_source: Optional[str] = None  # GPS_INPUT's altitude source, logged on change
+        self._alt_said = False
         self._heartbeat()
         self._reader = threading.Thread(target=self._read_loop, name="mapdb-mavlink", daemon=True)
         self._reader.start()
@@ -406,11 +412,11 @@ class MavlinkLink:
             self.sent[name] += 1
         return out
 
-    def _say_altitude(self, source: str) -> None:
-        if source == self._alt_source:
+    def _say_altitude(self, source: Optional[str]) -> None:
+        if source == self._alt_source and self._alt_said:
             return
-        self._alt_source = source
-        if source == "none":
+        self._alt_source, self._alt_said = source, True
+        if source is None:
             logger.warning("MAVLink: GPS_INPUT goes out as a 2D fix (no altitude), which "
                            "ArduPilot's EKF3 and PX4's EKF2 ignore: give --ground-amsl, or let the "
                            "autopilot stream GLOBAL_POSITION_INT on this link")
