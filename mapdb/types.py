@@ -132,6 +132,7 @@ class Frame:
     gt_lon: Optional[float] = None
     roll_deg: Optional[float] = None  # camera attitude prior, mapdb convention (see above)
     pitch_deg: Optional[float] = None
+    attitude_sigma_deg: Optional[float] = None  # the log's 1-sigma on roll/pitch (None: conf's)
     cx_px: Optional[float] = None  # principal point, full-image px (None: the image centre)
     cy_px: Optional[float] = None
     distortion: Optional[Distortion] = None  # OpenCV radial/tangential coefficients, full image
@@ -209,3 +210,13 @@ class Fix:
     @property
     def ok(self) -> bool:
         return self.status is Status.OK
+
+    @property
+    def cov_en(self):
+        """The horizontal covariance (2 x 2 numpy array, m^2; east, north), None without one."""
+        if self.sigma_e_m is None or self.sigma_n_m is None:
+            return None
+        import numpy as np
+
+        c = self.cov_en_m2 or 0.0
+        return np.array([[self.sigma_e_m ** 2, c], [c, self.sigma_n_m ** 2]])

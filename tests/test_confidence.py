@@ -35,3 +35,26 @@ def test_the_shipped_model_orders_fixes_sensibly():
     assert conf.confidence(60, 0.9, False) < conf.confidence(60, 0.0, False)  # a close rival
     assert math.isclose(sum(b["n"] for b in model["training_reliability"]),
                         model["samples_inside"] + model["samples_outside"])
+
+
+def test_within_is_the_gaussian_mass_inside_the_radius():
+    # isotropic: the Rayleigh law, closed form
+    for sigma in (1.0, 10.0, 25.0, 80.0):
+        want = 1 - math.exp(-25.0 ** 2 / (2 * sigma ** 2))
+        assert math.isclose(conf.within(sigma ** 2 * np.eye(2), 25.0), want, abs_tol=1e-9)
+    # elongated and correlated: against sampling
+    rng = np.random.default_rng(1)
+    a = np.array([[3.0, 1.0], [0.5, 0.4]]) * 12.0
+    cov = a @ a.T
+    e = rng.multivariate_normal([0, 0], cov, 400_000)
+    mc = float(np.mean(np.hypot(e[:, 0], e[:, 1]) < 25.0))
+    assert abs(conf.within(cov, 25.0) - mc) < 3e-3
+    assert conf.within(np.zeros((2, 2)), 25.0) == 1.0  # a point: certainly inside
+
+
+def test_an_imprecise_fix_is_less_confident_than_a_precise_one_at_the_same_place():
+    place = conf.confidence(200, 0.0, False)
+    precise = conf.confidence(200, 0.0, False, 3.0 ** 2 * np.eye(2))
+    loose = conf.confidence(200, 0.0, False, 30.0 ** 2 * np.eye(2))
+    assert math.isclose(precise, place, rel_tol=1e-6)
+    assert loose < 0.6 * place

@@ -337,3 +337,13 @@ def test_schema_agrees_with_reader_on_rows(tmp_path):
         (fr,) = read_flight(tmp_path / "f.csv")
         obj = {"image": "a.png", **{k: float(v) for k, v in cells.items()}}
         assert validator.is_valid(obj) == (fr.status is None), cells
+
+
+def test_the_attitude_sigma_column_is_read_and_checked(tmp_path):
+    Image.fromarray(noise_rgb(8, 8)).save(tmp_path / "a.png")
+    write_rows(tmp_path / "f.csv", ["image", "roll_deg", "pitch_deg", "attitude_sigma_deg"],
+               [["a.png", "1", "2", "0.2"], ["a.png", "1", "2", "0"], ["a.png", "1", "2", ""]])
+    good, zero, empty = read_flight(tmp_path / "f.csv")
+    assert good.status is None and good.attitude_sigma_deg == 0.2
+    assert zero.status is Status.BAD_ROW and "attitude_sigma_deg" in zero.error
+    assert empty.status is None and empty.attitude_sigma_deg is None

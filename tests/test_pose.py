@@ -208,3 +208,38 @@ def test_the_solver_learns_only_from_ok_fixes():
     assert solver.tilt.belief()[3.0] > 0.9
     solver.new_flight()
     assert solver.tilt.belief()[3.0] == pytest.approx(1 / 2)
+
+
+def test_a_log_that_states_its_attitude_accuracy_is_trusted_that_much():
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from mapdb.query.conf import QueryConf
+    from mapdb.types import Frame
+
+    rng = np.random.default_rng(5)
+    k = Intrinsics.centred(640, 480, 554.0)
+    img, world, _, _ = scene(rng, 30.0, 0.0, 0.0, 1200.0, k, noise=1.0)
+    solver = pose.CameraSolver(SimpleNamespace(levels=[5.0], tile_px=512, crs=CRS), None,
+                               QueryConf())
+    solver.correspondences = lambda cand: (img, world)
+    sigmas = {}
+    for stated in (None, 0.1):
+        frame = Frame("a.jpg", Path("a.jpg"), roll_deg=0.0, pitch_deg=0.0,
+                      attitude_sigma_deg=stated)
+        cp, why = solver.solve(SimpleNamespace(frame=frame, k=k, size=(640, 480)), None)
+        assert cp is not None, why
+        sigmas[stated] = math.sqrt(cp.cov_en[0, 0])
+    # at 1200 m the default 1 deg dominates what 200 points tell of the tilt; 0.1 deg does not
+    assert sigmas[None] > 5.0 and sigmas[0.1] < 0.5 * sigmas[None]
+
+
+def test_a_disputed_height_widens_the_ellipse_along_the_lever_arm():
+    assert not pose.disputed_scale_cov(1288.0, None, (0, 0), (100, 0)).any()
+    agree = pose.disputed_scale_cov(1010.0, 1000.0, (0.0, 0.0), (200.0, 0.0))
+    assert math.sqrt(agree[0, 0]) == pytest.approx(2.0) and agree[1, 1] == 0.0
+    # 29 % off, matched 260 m east of the camera: ~75 m east-west, nothing north-south
+    c = pose.disputed_scale_cov(1290.0, 1000.0, (500.0, 0.0), (760.0, 0.0))
+    assert math.sqrt(c[0, 0]) == pytest.approx(0.29 * 260.0) and c[1, 1] == pytest.approx(0.0)
+    assert np.all(np.linalg.eigvalsh(pose.disputed_scale_cov(900.0, 1000.0, (0, 0), (30, 40)))
+                  >= -1e-9)

@@ -33,7 +33,7 @@ FLIGHT_COLUMNS = [
     "image", "timestamp", "alt_agl_m", "yaw_deg", "hfov_deg", "focal_px", "lat", "lon",
 ]
 # Optional columns the query reads (schemas/flight.schema.json says what each means).
-ATTITUDE_COLUMNS = ["roll_deg", "pitch_deg"]  # mapdb convention (mapdb.camera)
+ATTITUDE_COLUMNS = ["roll_deg", "pitch_deg", "attitude_sigma_deg"]  # mapdb convention
 GIMBAL_COLUMNS = ["gimbal_yaw_deg", "gimbal_pitch_deg", "gimbal_roll_deg"]  # DJI convention
 CAMERA_COLUMNS = ["cx_px", "cy_px", "k1", "k2", "p1", "p2", "k3"]
 PRIOR_COLUMNS = ["prior_lat", "prior_lon", "prior_sigma_m"]
@@ -51,6 +51,7 @@ CSV_RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "lon": (-180.0, 180.0, True, True),
     "roll_deg": (-90.0, 90.0, False, False),
     "pitch_deg": (-90.0, 90.0, False, False),
+    "attitude_sigma_deg": (0.0, 30.0, False, True),
     "gimbal_yaw_deg": (-math.inf, math.inf, False, False),
     "gimbal_pitch_deg": (-180.0, 180.0, True, True),
     "gimbal_roll_deg": (-180.0, 180.0, True, True),
@@ -149,7 +150,7 @@ def _csv_frame(csv_path: Path, line: int, row: dict) -> Frame:
         name=name, path=path, video_time_s=video_t,
         timestamp=(row.get("timestamp") or "").strip() or None,
         alt_agl_m=values["alt_agl_m"], alt_amsl_m=values["alt_amsl_m"], yaw_deg=yaw,
-        roll_deg=roll, pitch_deg=pitch,
+        roll_deg=roll, pitch_deg=pitch, attitude_sigma_deg=values["attitude_sigma_deg"],
         hfov_deg=values["hfov_deg"], focal_px=values["focal_px"],
         cx_px=values["cx_px"], cy_px=values["cy_px"],
         distortion=tuple(v or 0.0 for v in dist) if any(v is not None for v in dist) else None,
@@ -256,7 +257,8 @@ def frame_row(frame: Frame, relative_to: Optional[Path] = None, **extra: Any) ->
     row = dict(image=image, timestamp=frame.timestamp, alt_agl_m=frame.alt_agl_m,
                yaw_deg=frame.yaw_deg, hfov_deg=frame.hfov_deg, focal_px=frame.focal_px,
                lat=frame.gt_lat, lon=frame.gt_lon, roll_deg=frame.roll_deg,
-               pitch_deg=frame.pitch_deg, cx_px=frame.cx_px, cy_px=frame.cy_px,
+               pitch_deg=frame.pitch_deg, attitude_sigma_deg=frame.attitude_sigma_deg,
+               cx_px=frame.cx_px, cy_px=frame.cy_px,
                **dict(zip(("k1", "k2", "p1", "p2", "k3"), dist)),
                prior_lat=frame.prior_lat, prior_lon=frame.prior_lon,
                prior_sigma_m=frame.prior_sigma_m)

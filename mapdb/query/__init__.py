@@ -209,16 +209,16 @@ class Localizer:
                        tile=-1 if top is None else top.tile, message=d.message)
         self.last_decision = d  # what decided this frame (calibration tools read it)
         fix = self._fix(shot, d.best, timer)
-        fix.confidence = self._confidence(d)
+        fix.confidence = self._confidence(d, fix.cov_en)
         self.flight.gate(frame, fix, pred, self.policy)
         return fix
 
     @staticmethod
-    def _confidence(d) -> Optional[float]:
+    def _confidence(d, cov) -> Optional[float]:
         from mapdb.query.confidence import confidence
 
         ratio = d.rival.evidence / max(d.best.evidence, 1e-9) if d.rival is not None else 0.0
-        p = confidence(d.best.inliers, ratio, d.best.factor > 1)
+        p = confidence(d.best.inliers, ratio, d.best.factor > 1, cov)
         return None if p is None else round(p, 4)
 
     def _search(self, shot: Shot, plans: list[ScalePlan], decoded: float, timer: Timer,

@@ -74,7 +74,8 @@ class QueryConf(Conf):
     pose_method: str = option("pnp", "'pnp' (IPPE/SQPnP + Levenberg-Marquardt) or 'homography' "
                               "(decomposition with K)", choices=("pnp", "homography"))
     attitude_sigma_deg: float = option(1.0, "1-sigma of a logged camera attitude (gimbal, "
-                                       "autopilot), degrees: how much the pose trusts it",
+                                       "autopilot), degrees: how much the pose trusts it, when "
+                                       "the log does not say (its attitude_sigma_deg column)",
                                        min=0, min_open=True)
     free_tilt_sigmas_deg: tuple[float, ...] = option(
         (3.0,), "without a logged attitude: the tilt regimes a flight may fly in (1-sigma from "

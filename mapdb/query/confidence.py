@@ -1,11 +1,17 @@
 """How likely a fix is right: a calibrated probability that it lies within 25 m.
 
-A logistic model over what the verification saw: the inliers (log), how close the best rival
-elsewhere came (rival evidence / best evidence), and whether the fix came from a swept yaw
-hypothesis (one try among many). Its coefficients are fitted by `tools/calibrate_confidence.py`
-on simulated flights over the bundled sample maps, with relaxed acceptance so that wrong fixes
-occur, and shipped in `mapdb/data/confidence.json` with the command that made them; the
-benchmark reports the reliability curve on flights it never saw.
+Two ways a fix misses 25 m, and two factors:
+- the wrong place (a chance match): a logistic model over what the verification saw, the
+  inliers (log), how close the best rival elsewhere came (rival evidence / best evidence), and
+  whether the fix came from a swept yaw hypothesis (one try among many). Its coefficients are
+  fitted by `tools/calibrate_confidence.py` on simulated flights over the bundled sample maps,
+  with relaxed acceptance so that wrong fixes occur, and shipped in `mapdb/data/confidence.json`
+  with the command that made them. There every fix at the right place is within a few metres,
+  so the model learns P(right place);
+- the right place, imprecisely: from high up and without a logged attitude, a degree of tilt
+  moves the camera tens of metres. `within(cov, 25)` is the probability mass of the fix's own
+  covariance inside 25 m.
+The confidence is their product; the benchmark reports its reliability on flights it never saw.
 """
 
 from __future__ import annotations
@@ -38,13 +44,40 @@ def _weights(path: str = str(MODEL)) -> Optional[np.ndarray]:
     return np.asarray(data["weights"], np.float64)
 
 
-def confidence(inliers: int, rival_ratio: float, swept: bool) -> Optional[float]:
-    """P(error < 25 m) of a fix, None when no fitted model ships."""
+def place(inliers: int, rival_ratio: float, swept: bool) -> Optional[float]:
+    """P(the fix is at the right place), None when no fitted model ships."""
     w = _weights()
     if w is None:
         return None
     z = float(features(inliers, rival_ratio, swept) @ w)
     return 1.0 / (1.0 + math.exp(-z))
+
+
+_ANGLES = np.linspace(0.0, 2 * math.pi, 256, endpoint=False)
+_DIRS = np.stack([np.cos(_ANGLES), np.sin(_ANGLES)])  # (2, 256) unit vectors
+
+
+def within(cov, radius: float) -> float:
+    """P(|e| < radius) for a 2-D e ~ N(0, cov): in polar coordinates the radial integral is
+    closed, (1 - exp(-r^2 q / 2)) / q with q = u' cov^-1 u, leaving a smooth integral over the
+    direction u (256 points: exact to ~1e-12 for any eccentricity a fix has)."""
+    c = np.asarray(cov, np.float64)
+    det = float(np.linalg.det(c))
+    if not np.all(np.isfinite(c)) or det <= 0.0:
+        return 1.0 if np.allclose(c, 0.0) else 0.0
+    q = np.einsum("in,ij,jn->n", _DIRS, np.linalg.inv(c), _DIRS)
+    mass = (1.0 - np.exp(-0.5 * radius ** 2 * q)) / q
+    return float(min(max(mass.mean() / math.sqrt(det), 0.0), 1.0))
+
+
+def confidence(inliers: int, rival_ratio: float, swept: bool, cov=None,
+               radius: float = 25.0) -> Optional[float]:
+    """P(error < `radius`) of a fix: P(right place) times, given the fix's horizontal covariance
+    `cov` (m^2), its mass within `radius`. None when no fitted model ships."""
+    p = place(inliers, rival_ratio, swept)
+    if p is None or cov is None:
+        return p
+    return p * within(cov, radius)
 
 
 def fit(x: np.ndarray, y: np.ndarray, weights: Optional[np.ndarray] = None, l2: float = 1e-2,

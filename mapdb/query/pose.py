@@ -474,6 +474,23 @@ def solve_regimes(img: np.ndarray, world: np.ndarray, k: Intrinsics, frame: Loca
     return _pose_of(mean, cov, obj, img, k, frame, method + "+tilt regimes"), log_z
 
 
+def disputed_scale_cov(height: float, logged: Optional[float], camera_xy,
+                       centroid_xy) -> np.ndarray:
+    """Covariance (m^2, 2 x 2) of what a height the log disputes says about the position.
+
+    A fit whose height is off by a fraction d of the logged one has the scale of the map
+    wrong by about d: exact where it matched, wrong by d x the distance elsewhere. The camera
+    lies `camera_xy - centroid_xy` from the matched ground, so its position is uncertain by d
+    times that lever arm, along it. Zero without a logged height, negligible when they agree;
+    a partial match that found a wrong scale (the tell of a false fix at high altitude) gets an
+    ellipse that says so."""
+    if not logged or logged <= 0:
+        return np.zeros((2, 2))
+    d = (height - logged) / logged
+    arm = np.asarray(camera_xy, np.float64) - np.asarray(centroid_xy, np.float64)
+    return d ** 2 * np.outer(arm, arm)
+
+
 class CameraSolver:
     """The pose stage of the query: from a verified candidate to the camera's pose, and the
     checks against the log that refuse an impossible one."""
@@ -486,6 +503,7 @@ class CameraSolver:
         self.tile_px = int(pack.tile_px)
         self.tilt = TiltMemory(tuple(conf.free_tilt_sigmas_deg))
         self._pending: Optional[tuple[str, np.ndarray]] = None  # (frame, log-evidence)
+        self.centroid = np.zeros(2)  # the last solved candidate's matched ground, working CRS
 
     def new_flight(self) -> None:
         self.tilt.reset()
@@ -517,7 +535,8 @@ class CameraSolver:
     def solve(self, shot, cand) -> tuple[Optional[CameraPose], str]:
         """(pose, '') from the candidate's correspondences, or (None, why not)."""
         img, world = self.correspondences(cand)
-        lf = LocalFrame.at(self.pack.crs, float(np.mean(world[:, 0])), float(np.mean(world[:, 1])))
+        self.centroid = np.mean(world[:, :2], axis=0)  # the matched ground (for `apply`)
+        lf = LocalFrame.at(self.pack.crs, float(self.centroid[0]), float(self.centroid[1]))
         frame, k, c = shot.frame, shot.k, self.conf
         if k is None:
             cp = solve_unknown_focal(img, world, shot.size, lf)
@@ -525,7 +544,8 @@ class CameraSolver:
                 None, "focal length unknown and not told by this near-nadir view")
         self._pending = None
         if frame.roll_deg is not None and frame.pitch_deg is not None:
-            prior = AttitudePrior(frame.roll_deg, frame.pitch_deg, c.attitude_sigma_deg)
+            sigma = frame.attitude_sigma_deg or c.attitude_sigma_deg  # the log's own, if it says
+            prior = AttitudePrior(frame.roll_deg, frame.pitch_deg, sigma)
             cp = solve(img, world, k, lf, c.pose_method, prior, c.pose_inflation)
         elif c.pose_method == "homography":
             cp = solve(img, world, k, lf, c.pose_method)
@@ -576,6 +596,7 @@ class CameraSolver:
         fix.roll_deg, fix.pitch_deg = round(cp.roll_deg, 2), round(cp.pitch_deg, 2)
         fix.position = Position.CAMERA
         cov = cp.cov_en + self.conf.pose_floor_m ** 2 * np.eye(2)
+        cov = cov + disputed_scale_cov(height, shot.frame.alt_agl_m, (cp.x, cp.y), self.centroid)
         fix.sigma_e_m, fix.sigma_n_m = (float(np.sqrt(cov[i, i])) for i in (0, 1))
         fix.cov_en_m2 = float(cov[0, 1])
         problem = self.implausible(shot.frame, cp, height)

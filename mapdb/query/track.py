@@ -272,9 +272,8 @@ class Flight:
         """A fix's position covariance for the track (m^2), with the floor of what it does not
         model; an image-centre fix (no pose) is the camera's position only within the tilt."""
         floor = self.conf.fix_floor_m ** 2 * np.eye(2)
-        if fix.sigma_e_m is not None and fix.sigma_n_m is not None:
-            c = fix.cov_en_m2 or 0.0
-            return np.array([[fix.sigma_e_m ** 2, c], [c, fix.sigma_n_m ** 2]]) + floor
+        if fix.cov_en is not None:
+            return fix.cov_en + floor
         alt = fix.alt_m or frame.alt_agl_m or 100.0
         return floor + (alt * math.tan(math.radians(CENTRE_TILT_DEG))) ** 2 * np.eye(2)
 
