@@ -112,3 +112,64 @@ def test_bad_start_priors(text, words):
     with pytest.raises(InputError, match=words):
         StartPrior.parse(text)
     assert StartPrior.parse("46.8,-91.9,300").radius_m == 300.0
+
+
+def _flight_fix(name, xy, sigma=5.0, inliers=60):
+    from mapdb.types import Fix
+
+    return Fix(name, Status.OK, x=float(xy[0]), y=float(xy[1]), inliers=inliers,
+               sigma_e_m=sigma, sigma_n_m=sigma, cov_en_m2=0.0)
+
+
+def _fly(points, conf=None, yaws=None):
+    """Localize fixes at `points` (one per second; `yaws` logged) through a Flight: the
+    statuses it gives."""
+    from mapdb.query.track import Flight
+
+    conf = conf or QueryConf()
+    fl, pol, out = Flight(conf), Policy(conf), []
+    for i, xy in enumerate(points):
+        frame = Frame(f"f{i}", Path(f"f{i}.jpg"), timestamp=f"2024-01-01T00:00:{i:02d}Z",
+                      yaw_deg=None if yaws is None else yaws[i])
+        fix = _flight_fix(frame.name, xy)
+        fl.gate(frame, fix, fl.prediction(fl.time_of(frame.timestamp), frame.yaw_deg), pol)
+        fl.observe(frame, fix)
+        out.append(fix.status)
+    return out
+
+
+def test_a_turn_restarts_the_track_on_two_agreeing_fixes_and_a_lone_jump_stays_refused():
+    east = [(30.0 * i, 0.0) for i in range(8)]  # 30 m/s east, then a sharp turn north
+    turn = [(210.0, 30.0 * k) for k in range(1, 5)]
+    st = _fly(east + turn)
+    assert st[:8] == [Status.OK] * 8
+    assert st[8] is Status.INCONSISTENT  # one fix off the straight line: maybe false
+    assert st[9:] == [Status.OK] * 3  # the second agrees with it: the track follows the turn
+    jump = east + [(240.0 + 400.0, 300.0)] + [(270.0 + 30.0 * k, 0.0) for k in range(3)]
+    st = _fly(jump)
+    assert st[8] is Status.INCONSISTENT and st[9:] == [Status.OK] * 3  # a lone false fix
+
+
+def test_a_turn_the_log_reports_widens_the_gate_along_the_turn_only():
+    east = [(30.0 * i, 0.0) for i in range(8)]
+    turn = [(210.0, 30.0 * k) for k in range(1, 5)]  # north: heading 90 -> 0
+    assert _fly(east + turn, yaws=[90.0] * 8 + [0.0] * 4) == [Status.OK] * 12
+    # the log says it turned north, the fix jumped east-south-east: still refused
+    jump = east + [(240.0 + 150.0, -60.0)]
+    assert _fly(jump, yaws=[90.0] * 8 + [0.0])[8] is Status.INCONSISTENT
+    # a yaw without a turn (a multirotor rotating its camera) keeps the straight prediction
+    assert _fly(east + [(240.0, 0.0)], yaws=[90.0] * 8 + [0.0])[8] is Status.OK
+
+
+def test_turn_shift_and_noise_lie_along_the_swing_and_vanish_without_a_turn():
+    tr = Track()
+    tr.x = np.array([0.0, 0.0, 0.0, 30.0])  # north at 30 m/s
+    for none in (None, 0.0):
+        shift, q = tr._turn(4.0, none)
+        assert not shift.any() and not q.any()
+    shift, q = tr._turn(4.0, 180.0)  # a U-turn: the velocity swings by -60 m/s north
+    assert shift == pytest.approx([0.0, -120.0, 0.0, -30.0], abs=1e-9)
+    assert q[1, 1] == pytest.approx(120.0 ** 2) and q[0, 0] == pytest.approx(0.0, abs=1e-9)
+    shift, q = tr._turn(4.0, 90.0)  # north -> east: the swing is (30, -30) m/s
+    assert shift[:2] == pytest.approx([60.0, -60.0])
+    assert q[0, 0] == pytest.approx(q[1, 1]) and q[0, 1] == pytest.approx(-q[0, 0])

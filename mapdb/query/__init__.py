@@ -190,7 +190,7 @@ class Localizer:
         decoded = image.shape[1] / full_w  # the decode may have shrunk the image
         shot = self._shot(frame, image)
         t = self.flight.time_of(frame.timestamp)
-        pred = self.flight.prediction(t)
+        pred = self.flight.prediction(t, frame.yaw_deg)
         prior = self.flight.search_prior(frame, pred)
         d = None
         if prior is not None:  # the track (or a log) says where: look there first

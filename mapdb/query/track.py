@@ -6,12 +6,13 @@ innovation covariance to the query (search prior, gating) and reset on gaps; the
 shorter than the adapter, and one dependency fewer ships on the drone.
 
 - predict(t): the position and covariance where the next frame must be (process noise: white
-  acceleration of `accel` m/s^2);
+  acceleration of `accel` m/s^2, and the turn the log's heading reports since the last fix);
 - gate(fix): the Mahalanobis distance of a fix from the prediction, against its own
   covariance plus the track's;
 - update(fix): fuse it. The track locks after two mutually consistent fixes (the second within
   the gate of the first plus any speed up to `max_speed`); a time gap, or too many frames
-  without a fix, drops the lock.
+  without a fix, drops the lock. Two fixes in a row that agree with each other and not with
+  the track restart it on them (a turn the log did not report).
 The filter never invents positions: fixes.csv stays one measured fix per frame; the filtered
 track is a separate output.
 """
@@ -96,9 +97,34 @@ class Track:
         q[np.ix_([1, 3], [1, 3])] = q1
         return f, q
 
-    def predict(self, t: float) -> Optional[Prediction]:
-        """Where the frame at time `t` must be (None without a track). A gap beyond
-        `max_gap_s`, or time running backwards, resets the track."""
+    def _turn(self, dt: float, turn_deg: Optional[float]) -> tuple[np.ndarray, np.ndarray]:
+        """State shift and process noise of a turn the log reports (its heading changed by
+        `turn_deg` since the last fix). Somewhere in `dt` the velocity swung from u0 to u1: the
+        frame lies between the straight line and |v| dt (u1 - u0) off it, and flies a new
+        velocity. The prediction moves half way and takes half the swing as its 1-sigma, so
+        both a straight flight (a yaw without a turn) and the full turn lie within the gate."""
+        shift, q = np.zeros(4), np.zeros((4, 4))
+        speed = float(np.hypot(self.x[2], self.x[3]))
+        if not turn_deg or speed <= 0:
+            return shift, q
+        u0 = self.x[2:] / speed
+        a = math.radians(turn_deg)  # headings turn clockwise: (east, north) rotates by -a
+        u1 = np.array([u0[0] * math.cos(a) + u0[1] * math.sin(a),
+                       -u0[0] * math.sin(a) + u0[1] * math.cos(a)])
+        swing = speed * (u1 - u0)  # the velocity change, m/s
+        n2 = float(swing @ swing)
+        if n2 < 1e-12:
+            return shift, q
+        shift[:2], shift[2:] = swing * dt / 2, swing / 2
+        w = np.outer(swing, swing) / n2
+        q[:2, :2] = n2 * dt ** 2 / 4 * w
+        q[2:, 2:] = n2 / 4 * w
+        return shift, q
+
+    def predict(self, t: float, turn_deg: Optional[float] = None) -> Optional[Prediction]:
+        """Where the frame at time `t` must be (None without a track); `turn_deg`: how far the
+        log's heading turned since the last fix. A gap beyond `max_gap_s`, or time running
+        backwards, resets the track."""
         if self.state is TrackState.EMPTY or self.t is None:
             return None
         dt = t - self.t
@@ -106,7 +132,8 @@ class Track:
             self.reset()
             return None
         f, q = self._f_q(dt)
-        x, p = f @ self.x, f @ self.p @ f.T + q
+        shift, q_turn = self._turn(dt, turn_deg)
+        x, p = f @ self.x + shift, f @ self.p @ f.T + q + q_turn
         return Prediction(t, x[:2].copy(), p[:2, :2].copy(), x[2:].copy())
 
     def distance2(self, pred: Prediction, xy, cov) -> float:
@@ -118,8 +145,8 @@ class Track:
     def consistent(self, pred: Optional[Prediction], xy, cov) -> bool:
         return pred is None or self.distance2(pred, xy, cov) <= CHI2_2D[self.gate_p]
 
-    def update(self, t: float, xy, cov) -> None:
-        """Fuse a fix (position, covariance m^2) taken at time `t`."""
+    def update(self, t: float, xy, cov, turn_deg: Optional[float] = None) -> None:
+        """Fuse a fix (position, covariance m^2) taken at time `t` (`turn_deg`: as `predict`)."""
         xy, cov = np.asarray(xy, np.float64), np.asarray(cov, np.float64)
         if self.state is TrackState.EMPTY:
             self.x = np.array([xy[0], xy[1], 0.0, 0.0])
@@ -129,7 +156,8 @@ class Track:
             self.state, self.t, self.misses = TrackState.TENTATIVE, t, 0
             return
         f, q = self._f_q(t - self.t)
-        x, p = f @ self.x, f @ self.p @ f.T + q
+        shift, q_turn = self._turn(t - self.t, turn_deg)
+        x, p = f @ self.x + shift, f @ self.p @ f.T + q + q_turn
         h = np.zeros((2, 4))
         h[0, 0] = h[1, 1] = 1.0
         s = h @ p @ h.T + cov
@@ -139,14 +167,14 @@ class Track:
         self.p = (self.p + self.p.T) / 2
         self.state, self.t, self.misses = TrackState.LOCKED, t, 0
 
-    def offer(self, t: float, xy, cov) -> None:
+    def offer(self, t: float, xy, cov, turn_deg: Optional[float] = None) -> None:
         """`update`, except that a second fix inconsistent with a tentative track (one fix)
         replaces it: one of the two was wrong, and the newer one is the better bet."""
         if self.state is TrackState.TENTATIVE:
             pred = self.predict(t)
             if pred is not None and not self.consistent(pred, xy, cov):
                 self.reset()
-        self.update(t, xy, cov)
+        self.update(t, xy, cov, turn_deg)
 
     def miss(self) -> None:
         """A frame without an accepted fix; too many in a row and the lock is dropped."""
@@ -209,13 +237,16 @@ class Flight:
         self.t_last: Optional[float] = None
         self.heading: Optional[float] = None  # estimated yaw of the last accepted fix
         self.fixes = 0
+        self.outlier: Optional[tuple] = None  # (frame, t, xy, cov) the track last refused
+        self.log_yaw: Optional[float] = None  # the logged yaw of the last accepted fix
 
     def reset(self) -> None:
         from mapdb.query.hypotheses import YawMemory
 
         self.track.reset()
         self.yaw = YawMemory()
-        self.t_last, self.heading, self.fixes = None, None, 0
+        self.t_last, self.heading, self.fixes, self.outlier = None, None, 0, None
+        self.log_yaw = None
 
     def time_of(self, timestamp: Optional[str]) -> float:
         """The frame's time: its timestamp, else `frame_interval_s` after the previous frame."""
@@ -224,11 +255,20 @@ class Flight:
             t = (self.t_last if self.t_last is not None else 0.0) + self.conf.frame_interval_s
         return t
 
-    def prediction(self, t: float) -> Optional[Prediction]:
-        """The locked track's prediction for time `t` (None: no track, or not tracking)."""
+    def turn(self, yaw_deg: Optional[float]) -> Optional[float]:
+        """How far the log's heading turned (degrees, clockwise) since the last accepted fix;
+        None when either is not logged. The log's, not the fixes': a false fix cannot claim a
+        turn to pass the gate."""
+        if yaw_deg is None or self.log_yaw is None:
+            return None
+        return (yaw_deg - self.log_yaw + 180.0) % 360.0 - 180.0
+
+    def prediction(self, t: float, yaw_deg: Optional[float] = None) -> Optional[Prediction]:
+        """The locked track's prediction for time `t` of a frame whose log says `yaw_deg`
+        (None: no track, or not tracking)."""
         if not self.tracking:
             return None
-        pred = self.track.predict(t)
+        pred = self.track.predict(t, self.turn(yaw_deg))
         return pred if self.track.locked else None
 
     def _xy(self, lat: float, lon: float) -> np.ndarray:
@@ -286,18 +326,43 @@ class Flight:
 
         if pred is None or not fix.ok or fix.x is None:
             return
-        d2 = self.track.distance2(pred, (fix.x, fix.y), self.fix_cov(frame, fix))
+        log = logging.getLogger(__name__)
+        t, xy, cov = self.time_of(frame.timestamp), (fix.x, fix.y), self.fix_cov(frame, fix)
+        d2 = self.track.distance2(pred, xy, cov)
         status = policy.gate(d2, fix.inliers)
         if status is Status.OK and d2 > policy.gate_d2:
-            logging.getLogger(__name__).info(
-                "%s: %d inliers override the track (%.0f sigma off); it restarts here",
-                frame.name, fix.inliers, math.sqrt(d2))
+            log.info("%s: %d inliers override the track (%.0f sigma off); it restarts here",
+                     frame.name, fix.inliers, math.sqrt(d2))
             self.track.reset()
+        elif status is not Status.OK and self._agrees_with_outlier(t, xy, cov):
+            # two fixes in a row that agree with each other and not with the track: the vehicle
+            # turned (or the track was wrong); they are a new lock, as any two consistent fixes
+            name = self.outlier[0]
+            log.info("%s: agrees with %s, not with the track; the track restarts on the two",
+                     frame.name, name)
+            self.track.reset()
+            self.track.update(*self.outlier[1:])
+            status = Status.OK
         if status is not Status.OK:
             fix.status = status
             fix.message = (f"{math.hypot(fix.x - pred.xy[0], fix.y - pred.xy[1]):.0f} m from "
                            f"the track's prediction ({math.sqrt(d2):.1f} sigma) with "
                            f"{fix.inliers} inliers")
+            self.outlier = (frame.name, t, np.asarray(xy, np.float64), cov)
+        else:
+            self.outlier = None
+
+    def _agrees_with_outlier(self, t: float, xy, cov) -> bool:
+        """Whether a fix the track refuses agrees with the last one it refused: within the gate of
+        a track started on that one alone (any speed up to `max_speed`)."""
+        if self.outlier is None:
+            return False
+        _, t0, xy0, cov0 = self.outlier
+        single = Track(self.track.accel, self.track.max_speed, self.track.max_gap_s,
+                       gate_p=self.track.gate_p)
+        single.update(t0, xy0, cov0)
+        pred = single.predict(t)
+        return pred is not None and single.consistent(pred, xy, cov)
 
     def observe(self, frame, fix) -> None:
         """Learn from a fix of this flight (made now, or read back when a query resumes): the
@@ -307,7 +372,9 @@ class Flight:
             self.yaw.learn(frame.yaw_deg, fix.yaw_deg)
             self.heading = fix.yaw_deg
             if self.tracking and fix.x is not None:
-                self.track.offer(t, (fix.x, fix.y), self.fix_cov(frame, fix))
+                self.track.offer(t, (fix.x, fix.y), self.fix_cov(frame, fix),
+                                 self.turn(frame.yaw_deg))
+            self.log_yaw = frame.yaw_deg
             self.fixes += 1
         elif frame.status is None:
             self.track.miss()
