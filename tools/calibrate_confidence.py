@@ -1,4 +1,8 @@
-"""Fit the fix confidence model (P(error < 25 m)) on simulated flights over the sample maps.
+"""Fit the fix confidence model's place term on simulated flights over the sample maps.
+
+The label is P(error < 25 m); on these low flights every fix at the right place is within a few
+metres, so what the logistic model learns is P(right place). The query multiplies it by the
+fix's own covariance mass within 25 m (`mapdb.query.confidence`), which is ~1 here.
 
     python tools/calibrate_confidence.py [--frames 12] [--out mapdb/data/confidence.json]
 
