@@ -34,7 +34,8 @@ Flight CSV (`flight.csv`, written with `mapdb.flight.write_flight_csv`), one row
 - roll_deg, pitch_deg: the logged camera attitude, mapdb convention (`mapdb.camera`: pitch > 0
   turns the optical axis towards the image top, roll > 0 towards the image right; R_cam->ENU =
   N(yaw) Ry(roll) Rx(pitch)); with attitude_noise_deg the log's noise is added and
-  true_roll_deg / true_pitch_deg hold the rendered attitude;
+  true_roll_deg / true_pitch_deg hold the rendered attitude; attitude_sigma_deg: the accuracy
+  the log states, that noise and no better than a good INS (`LOG_ATTITUDE_FLOOR_DEG`);
 - extras: gsd_m (nadir ground sampling distance, m/px), k1, alt_amsl_m (with a DEM), and the
   appearance actually drawn: gain, wb_r, wb_g, wb_b, haze, blur_px, noise_dn, jpeg_quality.
 """
@@ -668,6 +669,9 @@ def _terrain(dem: Path, scale: float, work, box, src):
     return t
 
 
+LOG_ATTITUDE_FLOOR_DEG = 0.1  # the best a log claims (a good INS): a noiseless one says this
+
+
 def _truth_extras(pose: "Pose", noise: float, terrain) -> dict:
     out = {}
     if noise > 0:
@@ -919,7 +923,9 @@ def _render(src, work, camera, stretch, terrain, warp, pts, track_az, alt, headi
             hfov_deg=round(camera.hfov_deg, 6), focal_px=round(camera.focal_px, 4),
             lat=round(lat, 9), lon=round(lon, 9), center_lat=round(clat, 9),
             center_lon=round(clon, 9), roll_deg=round(float(logged[i, 0]), 4),
-            pitch_deg=round(float(logged[i, 1]), 4), gsd_m=round(camera.gsd(pose.alt_m), 6),
+            pitch_deg=round(float(logged[i, 1]), 4),
+            attitude_sigma_deg=max(attitude_noise_deg, LOG_ATTITUDE_FLOOR_DEG),
+            gsd_m=round(camera.gsd(pose.alt_m), 6),
             **_truth_extras(pose, attitude_noise_deg, terrain),
             k1=camera.k1, **{k: round(float(v), 4) for k, v in look.items()},
             jpeg_quality=quality,

@@ -419,17 +419,6 @@ def run_method(pack: Path, flights: dict[str, tuple[Path, list, Optional[set]]],
                 fps=round(n / loc_s, 3) if loc_s > 0 else None)
 
 
-LOG_ATTITUDE_FLOOR_DEG = 0.1  # what a good INS or gimbal log claims at best
-
-
-def stated_attitude_sigma(spec: "FlightSpec") -> float:
-    """The roll/pitch accuracy a simulated flight's log states: the noise the simulator added,
-    and no better than a good INS (a noiseless log still claims 0.1 deg). Real photos state
-    nothing and get the query's default."""
-    noise = float((spec.simulate or {}).get("attitude_noise_deg", 0.0))
-    return max(noise, LOG_ATTITUDE_FLOOR_DEG)
-
-
 def _read(flight: Path) -> list:
     from mapdb.flight import read_flight
 
@@ -450,9 +439,7 @@ def run_benchmark(bench: Benchmark, methods: Sequence[str], workdir: Path, *,
         path = ensure_flight(spec, workdir, log, data)
         every = _read(path)
         if not spec.attitude:  # the log withholds the camera's attitude
-            every = [dataclasses.replace(f, roll_deg=None, pitch_deg=None) for f in every]
-        elif spec.simulate is not None:  # the simulated log states its attitude accuracy
-            every = [dataclasses.replace(f, attitude_sigma_deg=stated_attitude_sigma(spec))
+            every = [dataclasses.replace(f, roll_deg=None, pitch_deg=None, attitude_sigma_deg=None)
                      for f in every]
         frames = select_frames(every, spec.max_frames)
         subset = {f.name for f in frames} if len(frames) < len(every) else None
