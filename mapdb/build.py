@@ -187,9 +187,8 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     `session`: a `distributed.Session` whose Dask workers read and extract the tiles (None:
     this process); `chunk_tiles` candidates per Dask task. Returns the path of the finished pack.
     """
-    from mapdb import extract, geo, tiling
+    from mapdb import extract, tiling
     from mapdb.pack import PackWriter
-    from mapdb.weights import file_sha256
 
     pack = Path(pack)
     inputs = [Path(p) for p in inputs]
@@ -223,9 +222,6 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
         terrain.check_covers(terrain_dem, wcrs, *_footprint_points(mosaics, wcrs))
     extract.set_threads(threads)
 
-    input_records = [{"path": str(m.path), "sha256": file_sha256(m.path), "crs": geo.crs_name(m.crs),
-                      "bounds_lonlat": list(m.bounds_lonlat), "width": m.width, "height": m.height,
-                      "bands": list(m.bands)} for m in mosaics]
     build_args = {"crs": crs, "gsd": gsds, "tile_px": tile_px, "overlap": overlap,
                   "min_valid": min_valid, "bands": bands, "preset": preset, "index": index,
                   "batch_size": batch_size, "bounds_lonlat": bounds_lonlat,
@@ -238,26 +234,7 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     if shard is not None:  # in build_args and the manifest, hence in the fingerprint
         lo, hi = shard_range(len(specs), *shard)
         build_args["shard"] = [int(shard[0]), int(shard[1])]
-    manifest = {
-        "mapdb_version": __version__,
-        "crs_wkt": wcrs.to_wkt(),
-        "crs": geo.crs_name(wcrs),
-        "levels": gsds,
-        "tile_px": tile_px,
-        "overlap": overlap,
-        "min_valid": min_valid,
-        "preset": preset,
-        "models": {"backbone": {k: minfo[k] for k in
-                                ("backbone", "weights_name", "weights_sha256", "global_dim",
-                                 "dense_dim", "dense_stride")}},
-        "build_args": build_args,
-        "inputs": input_records,
-        "jpeg_quality": jpeg_quality,
-        "encoding": {"dense": enc["dense_dtype"], "image": enc["image_format"],
-                     "quality": jpeg_quality, "chroma": enc["chroma"]},
-        "area_km2": float(sum(m.valid_area_m2 for m in mosaics) / 1e6),
-        "dem": None if terrain_dem is None else _dem_record(terrain_dem),
-    }
+    manifest = _manifest(mosaics, wcrs, build_args, minfo, enc, terrain_dem)
     if shard is not None:
         manifest["shard"] = {"index": int(shard[0]), "count": int(shard[1]),
                              "candidates": [lo, hi], "total_candidates": len(specs)}
@@ -278,16 +255,9 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     if writer.committed:
         logger.warning("resuming %s: %d tiles already built", part, writer.committed)
 
-    source_valid_px = {}
-    for spec in specs:
-        key = (spec.source, spec.level)
-        if key not in source_valid_px:
-            source_valid_px[key] = mosaics[spec.source].valid_area_m2 / spec.gsd ** 2
-
+    source_valid_px = _source_valid_px(specs, mosaics)
     todo = specs[start:hi]
     bar = _progress(total=hi - lo, initial=start - lo, enabled=progress)
-    kept_this_run = 0
-    t0 = time.perf_counter()
     try:
         if session is not None:
             from mapdb import distributed
@@ -299,13 +269,8 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
                 pretrained=pretrained, threads=threads, jpeg_quality=jpeg_quality, encoding=enc,
                 dem=None if dem is None else str(dem), dem_scale=dem_scale,
                 batch_size=batch_size, models=manifest["models"], mapdb_version=__version__)
-            for rows in distributed.run(session, job, todo, chunk_tiles=chunk_tiles,
-                                        on_done=bar.update):
-                append_rows(writer, rows)
-                kept_this_run += len(rows["jpeg"])
-                bar.set_postfix_str(f"{kept_this_run / (time.perf_counter() - t0):.1f} tiles/s")
-            todo = []  # done: the inline loop below sees no tile
-        if todo:
+            _build_distributed(writer, session, job, todo, chunk_tiles, bar)
+        elif todo:
             _build_inline(writer, model, todo, tiling.TileReader(mosaics, wcrs, gsds, tile_px),
                           min_valid, source_valid_px, batch_size, wcrs, device, enc, terrain_dem,
                           bar)
@@ -320,6 +285,60 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
 
     _finalize(writer, part, pack, manifest, index, lo, hi, min_valid)
     return pack
+
+
+def _manifest(mosaics, wcrs, build_args: dict, minfo: dict, enc: dict, terrain_dem) -> dict:
+    """The pack's manifest (before the counts and the index that finishing adds); the inputs'
+    sha256 are in it, so its fingerprint tells a resumable partial file from another build's."""
+    from mapdb import geo
+    from mapdb.weights import file_sha256
+
+    a = build_args
+    return {
+        "mapdb_version": __version__,
+        "crs_wkt": wcrs.to_wkt(),
+        "crs": geo.crs_name(wcrs),
+        "levels": a["gsd"],
+        "tile_px": a["tile_px"],
+        "overlap": a["overlap"],
+        "min_valid": a["min_valid"],
+        "preset": a["preset"],
+        "models": {"backbone": {k: minfo[k] for k in
+                                ("backbone", "weights_name", "weights_sha256", "global_dim",
+                                 "dense_dim", "dense_stride")}},
+        "build_args": build_args,
+        "inputs": [{"path": str(m.path), "sha256": file_sha256(m.path),
+                    "crs": geo.crs_name(m.crs), "bounds_lonlat": list(m.bounds_lonlat),
+                    "width": m.width, "height": m.height, "bands": list(m.bands)}
+                   for m in mosaics],
+        "jpeg_quality": enc["jpeg_quality"],
+        "encoding": {"dense": enc["dense_dtype"], "image": enc["image_format"],
+                     "quality": enc["jpeg_quality"], "chroma": enc["chroma"]},
+        "area_km2": float(sum(m.valid_area_m2 for m in mosaics) / 1e6),
+        "dem": None if terrain_dem is None else _dem_record(terrain_dem),
+    }
+
+
+def _source_valid_px(specs, mosaics) -> dict:
+    """{(source, level): the source's valid pixels at that level} (for `keep_tile`)."""
+    out = {}
+    for spec in specs:
+        key = (spec.source, spec.level)
+        if key not in out:
+            out[key] = mosaics[spec.source].valid_area_m2 / spec.gsd ** 2
+    return out
+
+
+def _build_distributed(writer, session, job, todo: list, chunk_tiles: Optional[int], bar) -> None:
+    """The `todo` candidates read and extracted by the session's Dask workers; this process
+    appends their rows as they come."""
+    from mapdb import distributed
+
+    kept, t0 = 0, time.perf_counter()
+    for rows in distributed.run(session, job, todo, chunk_tiles=chunk_tiles, on_done=bar.update):
+        append_rows(writer, rows)
+        kept += len(rows["jpeg"])
+        bar.set_postfix_str(f"{kept / (time.perf_counter() - t0):.1f} tiles/s")
 
 
 def _build_inline(writer, model, todo: list, reader, min_valid: float, source_valid_px: dict,
