@@ -772,7 +772,7 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
     Deterministic: the same arguments give the same bytes.
     """
     from mapdb.flight import write_flight_csv
-    from mapdb.geo import crs_name, to_lonlat
+    from mapdb.geo import crs_name
 
     out_dir, geotiff = Path(out_dir), Path(geotiff)
     alts = (float(alt_m), float(alt_m)) if np.isscalar(alt_m) else tuple(float(a) for a in alt_m)
