@@ -559,6 +559,9 @@ def _messages(text: str) -> tuple:
 @click.option("--gps-satellites", type=click.IntRange(0, 60), default=10, show_default=True,
               help="Satellite count GPS_INPUT and GGA report (mapdb sees none; an EKF inflates "
               "the accuracy of a GPS with 5 or fewer).")
+@click.option("--min-confidence", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+              help="Send only ok fixes at least this likely to be within 25 m (their confidence); "
+              "the others still go to --fixes.")
 @click.option("--mount", type=click.Choice(["gimbal", "fixed"]), default="gimbal",
               show_default=True, help="Camera on a nadir gimbal (heading from the autopilot) or "
               "fixed to the body (its whole attitude).")
@@ -617,7 +620,7 @@ def _messages(text: str) -> tuple:
 @clean_errors(interrupted="the outputs hold every fix made before the stop")
 def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
             mavlink_messages, mavlink_frame, mavlink_sysid, origin_text, ground_amsl,
-            gps_satellites, mount,
+            gps_satellites, min_confidence, mount,
             camera_yaw, no_priors, no_stream_request, autopilot_prior_m, nmea, srt, log_path, time_offset, hfov, focal_px, camera_file,
             alt_m, existing, keep_all, idle_stop_s, max_frames, top_k, weights, conf_text, profile,
             independent, prior_text, threads, device, overwrite):
@@ -659,7 +662,8 @@ def run_cmd(pack, source, fixes, geojson, kml, gpx, stats_path, mavlink_address,
     result = run_live(
         pack, source, conf=conf, camera=CameraOptions(hfov, focal_px, camera_file, alt_m),
         srt=srt, log=log_path, time_offset_s=time_offset, mavlink=mav, nmea=nmea,
-        ground_amsl_m=ground_amsl, gps_satellites=gps_satellites, fixes_path=fixes, geojson=geojson, kml=kml, gpx=gpx,
+        ground_amsl_m=ground_amsl, gps_satellites=gps_satellites,
+        min_confidence=min_confidence, fixes_path=fixes, geojson=geojson, kml=kml, gpx=gpx,
         stats_path=stats_path, profile=profile, keep_all=keep_all, existing=existing,
         idle_stop_s=idle_stop_s, max_frames=max_frames,
         prior=StartPrior.parse(prior_text) if prior_text else None, threads=threads,

@@ -120,3 +120,30 @@ def test_a_failing_write_is_logged_not_raised(caplog):
     out._sock.close()  # the socket is gone (as after a network failure)
     assert not out.send(a_fix(), WHEN) and out.errors == 1
     assert "write failed" in caplog.text
+
+
+def test_min_confidence_holds_unlikely_fixes_back_from_the_link_but_not_from_the_file(tmp_path):
+    from dataclasses import replace
+
+    import csv
+
+    from mapdb.link import _Outputs
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(0.5)
+    outs = _Outputs(None, f"udp:127.0.0.1:{rx.getsockname()[1]}", tmp_path / "fixes.csv", False,
+                    None, 10, min_confidence=0.5)
+    try:
+        weak, strong = replace(a_fix(), image="weak.jpg", confidence=0.2), \
+            replace(a_fix(), image="strong.jpg", confidence=0.9)
+        assert outs.send(weak, WHEN, None) == []
+        with pytest.raises(socket.timeout):
+            rx.recv(4096)
+        assert outs.send(strong, WHEN, None) == ["nmea"]
+        assert rx.recv(4096).startswith(b"$GPGGA")
+    finally:
+        outs.close()
+        rx.close()
+    with open(tmp_path / "fixes.csv", newline="") as f:
+        assert [r["image"] for r in csv.DictReader(f)] == ["weak.jpg", "strong.jpg"]

@@ -73,10 +73,11 @@ class _Outputs:
 
     def __init__(self, mavlink: Optional[MavlinkOptions], nmea: Optional[str],
                  fixes_path: Optional[Path], profile: bool, ground_amsl_m: Optional[float],
-                 satellites: int):
+                 satellites: int, min_confidence: float = 0.0):
         from mapdb.link.nmea import NmeaOut
         from mapdb.query.output import FixWriter
 
+        self.min_confidence = min_confidence
         self.mav = self.nmea = self.writer = None
         try:
             if mavlink is not None:
@@ -90,10 +91,20 @@ class _Outputs:
             self.close()
             raise
 
+    def held_back(self, fix: Fix) -> bool:
+        """An ok fix too unlikely to be within 25 m for the autopilot (`--min-confidence`): kept
+        in --fixes, not sent."""
+        return fix.ok and fix.confidence is not None and fix.confidence < self.min_confidence
+
     def send(self, fix: Fix, capture_s: float, height_m: Optional[float]) -> list[str]:
-        sent = self.mav.send(fix, capture_s, height_m) if self.mav is not None else []
-        if self.nmea is not None and self.nmea.send(fix, capture_s):
-            sent.append("nmea")
+        sent: list[str] = []
+        if self.held_back(fix):
+            logger.info("%s: confidence %.2f below --min-confidence %.2f; not sent", fix.image,
+                        fix.confidence, self.min_confidence)
+        else:
+            sent = self.mav.send(fix, capture_s, height_m) if self.mav is not None else []
+            if self.nmea is not None and self.nmea.send(fix, capture_s):
+                sent.append("nmea")
         if self.writer is not None:
             self.writer.write(fix)
         return sent
@@ -182,7 +193,7 @@ def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], 
         log: Optional[Path] = None, time_offset_s: Optional[float] = None,
         mavlink: Optional[MavlinkOptions] = None,
         nmea: Optional[str] = None, ground_amsl_m: Optional[float] = None,
-        gps_satellites: int = NOMINAL_SATELLITES,
+        gps_satellites: int = NOMINAL_SATELLITES, min_confidence: float = 0.0,
         fixes_path: Optional[Path] = None, geojson: Optional[Path] = None,
         kml: Optional[Path] = None, gpx: Optional[Path] = None, stats_path: Optional[Path] = None,
         profile: bool = False, keep_all: bool = False, existing: bool = False,
@@ -198,6 +209,8 @@ def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], 
     frames are searched within it until the track locks.
     `ground_amsl_m`: the map surface's height above MSL, for MSL altitudes in GPS_INPUT / GGA.
     `gps_satellites`: the satellite count GPS_INPUT and GGA report (a nominal one, see mavlink).
+    `min_confidence`: ok fixes whose confidence (P(within 25 m)) is lower are written to
+    `fixes_path` but not sent to the autopilot or the NMEA target.
     `keep_all`: localize every frame (a replay) instead of dropping to the newest.
     """
     from mapdb import extract
@@ -206,6 +219,10 @@ def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], 
     from mapdb.query.output import write_tracks
 
     conf = QueryConf.coerce(conf)
+    if not 0.0 <= min_confidence <= 1.0:
+        from mapdb.errors import InputError
+
+        raise InputError(f"--min-confidence {min_confidence:g}: give a probability in 0..1")
     outputs = {"--fixes": fixes_path, "--geojson": geojson, "--kml": kml, "--gpx": gpx,
                "--stats": stats_path}
     inputs = [Path(pack)] + ([Path(source)] if Path(source).exists() else []) + [
@@ -218,7 +235,8 @@ def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], 
     src = open_source(str(source), existing=existing, idle_stop_s=idle_stop_s)
     try:
         chain = list(priors) + _file_priors(src, srt, log, time_offset_s)
-        outs = _Outputs(mavlink, nmea, fixes_path, profile, ground_amsl_m, gps_satellites)
+        outs = _Outputs(mavlink, nmea, fixes_path, profile, ground_amsl_m, gps_satellites,
+                        min_confidence)
     except BaseException:
         src.close()
         raise
