@@ -11,8 +11,9 @@ shorter than the adapter, and one dependency fewer ships on the drone.
   covariance plus the track's;
 - update(fix): fuse it. The track locks after two mutually consistent fixes (the second within
   the gate of the first plus any speed up to `max_speed`); a time gap, or too many frames
-  without a fix, drops the lock. Two fixes in a row that agree with each other and not with
-  the track restart it on them (a turn the log did not report).
+  without a fix, drops the lock. Two refused fixes (no accepted one between them, at most
+  `max_gap_s` apart) that agree with each other restart it on them (a turn the log did not
+  report).
 The filter never invents positions: fixes.csv stays one measured fix per frame; the filtered
 track is a separate output.
 """
@@ -335,8 +336,8 @@ class Flight:
                      frame.name, fix.inliers, math.sqrt(d2))
             self.track.reset()
         elif status is not Status.OK and self._agrees_with_outlier(t, xy, cov):
-            # two fixes in a row that agree with each other and not with the track: the vehicle
-            # turned (or the track was wrong); they are a new lock, as any two consistent fixes
+            # two refused fixes that agree with each other: the vehicle turned (or the track
+            # was wrong); they are a new lock, as any two consistent fixes
             name = self.outlier[0]
             log.info("%s: agrees with %s, not with the track; the track restarts on the two",
                      frame.name, name)
@@ -353,8 +354,9 @@ class Flight:
             self.outlier = None
 
     def _agrees_with_outlier(self, t: float, xy, cov) -> bool:
-        """Whether a fix the track refuses agrees with the last one it refused: within the gate of
-        a track started on that one alone (any speed up to `max_speed`)."""
+        """Whether a fix the track refuses agrees with the last one it refused (no fix accepted
+        since, at most `max_gap_s` before): within the gate of a track started on that one alone
+        (any speed up to `max_speed`)."""
         if self.outlier is None:
             return False
         _, t0, xy0, cov0 = self.outlier
