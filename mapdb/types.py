@@ -212,11 +212,11 @@ class Fix:
         return self.status is Status.OK
 
     @property
-    def cov_en(self):
-        """The horizontal covariance (2 x 2 numpy array, m^2; east, north), None without one."""
-        if self.sigma_e_m is None or self.sigma_n_m is None:
+    def cov_en(self) -> Optional[np.ndarray]:
+        """The horizontal covariance (2 x 2, m^2; east, north), None without finite sigmas (an
+        unknown or non-finite correlation counts as 0)."""
+        se, sn = self.sigma_e_m, self.sigma_n_m
+        if se is None or sn is None or not (np.isfinite(se) and np.isfinite(sn)):
             return None
-        import numpy as np
-
-        c = self.cov_en_m2 or 0.0
-        return np.array([[self.sigma_e_m ** 2, c], [c, self.sigma_n_m ** 2]])
+        c = self.cov_en_m2 if self.cov_en_m2 is not None and np.isfinite(self.cov_en_m2) else 0.0
+        return np.array([[se ** 2, c], [c, sn ** 2]])

@@ -233,6 +233,13 @@ def test_bad_link_inputs_are_one_line(scene, tmp_path):
     assert "lies outside the pack" in one_error_line(r)
     r = cli_run("-q", "run", pack, "--source", flight, "--prior", "10,10,0")  # a usage error
     assert r.exit_code == 2 and "LAT,LON,RADIUS_M" in r.output
+    r = cli_run("-q", "run", pack, "--source", flight, "--min-confidence", 1.5)
+    assert r.exit_code == 2 and "--min-confidence" in r.output
+    from mapdb.errors import InputError
+    from mapdb.link import run as run_live
+
+    with pytest.raises(InputError, match="--min-confidence"):  # the library refuses it too
+        run_live(pack, flight, min_confidence=-0.1)
 
 
 def test_query_gpx_and_eval_plots_over_the_pack(scene, tmp_path):

@@ -117,11 +117,8 @@ def gps_time(unix_s: float) -> tuple[int, int]:
 
 def cov_en(fix: Fix, unknown_m: float) -> tuple[np.ndarray, bool]:
     """((2, 2) east/north covariance m^2, known) of a fix; `unknown_m`^2 isotropic if unknown."""
-    if fix.sigma_e_m is None or fix.sigma_n_m is None or not all(
-            math.isfinite(v) for v in (fix.sigma_e_m, fix.sigma_n_m)):
-        return np.eye(2) * unknown_m ** 2, False
-    c = fix.cov_en_m2 if fix.cov_en_m2 is not None and math.isfinite(fix.cov_en_m2) else 0.0
-    return np.array([[fix.sigma_e_m ** 2, c], [c, fix.sigma_n_m ** 2]]), True
+    cov = fix.cov_en
+    return (np.eye(2) * unknown_m ** 2, False) if cov is None else (cov, True)
 
 
 def horizontal_accuracy(fix: Fix, unknown_m: float) -> float:
