@@ -732,6 +732,85 @@ def _remove_partial(out_dir: Path, written: list, made: Optional[Path]) -> None:
                 d = d.parent
 
 
+def _check_args(*, pattern, alt_m, alts, hfov_deg, size, speed_mps, interval_s, tilt_deg,
+                heading_noise_deg, distortion_k1, jpeg_quality, q, n_frames, length_m, margin_m,
+                attitude_noise_deg, warp_m, warp_wavelength_m) -> None:
+    """`simulate`'s arguments, refused with one line naming the bad one and its valid range."""
+    _check(pattern in ("straight", "lawnmower", "random"),
+           f"pattern={pattern!r}: use straight, lawnmower or random")
+    _check(len(alts) == 2 and 0 < alts[0] <= alts[1],
+           f"alt_m={alt_m!r}: give a positive height or (min, max) with min <= max")
+    _check(5.0 <= hfov_deg <= 150.0, f"hfov_deg={hfov_deg}: use a field of view in 5..150 degrees")
+    _check(len(size) == 2 and 8 <= size[0] <= 20000 and 8 <= size[1] <= 20000,
+           f"size={size!r}: give (width, height) in pixels, 8..20000")
+    _check(speed_mps > 0 and interval_s > 0, "speed_mps and interval_s must be positive")
+    _check(0 <= tilt_deg <= 30, f"tilt_deg={tilt_deg}: use 0..30 degrees")
+    _check(heading_noise_deg >= 0, "heading_noise_deg must be >= 0")
+    _check(-1.0 < distortion_k1 < 1.0, f"distortion_k1={distortion_k1}: use a value in (-1, 1)")
+    _check(len(q) == 2 and 1 <= q[0] <= q[1] <= 100, f"jpeg_quality={jpeg_quality!r}: use 1..100")
+    _check(n_frames is None or n_frames >= 1, f"n_frames={n_frames}: need at least one frame")
+    _check(length_m is None or length_m >= 0, f"length_m={length_m}: must be >= 0")
+    _check(margin_m is None or margin_m >= 0, f"margin_m={margin_m}: must be >= 0")
+    _check(0 <= attitude_noise_deg <= 10, f"attitude_noise_deg={attitude_noise_deg}: use 0..10")
+    _check(0 <= warp_m <= 100 and warp_wavelength_m > 0, "warp_m must be in 0..100 m and "
+           "warp_wavelength_m positive")
+
+
+def _frame_count(length_m, n_frames, natural_m: float, spacing_m: float, speed_mps: float,
+                 interval_s: float) -> tuple[int, float, float]:
+    """(frames, spacing m, interval s) as `simulate`'s docstring says for length_m / n_frames."""
+    if length_m is None and n_frames is None:
+        n = int(natural_m // spacing_m) + 1
+        if n > MAX_DEFAULT_FRAMES:
+            logger.info("path of %.0f m capped at %d frames; pass length_m or n_frames for "
+                        "more", natural_m, MAX_DEFAULT_FRAMES)
+            n = MAX_DEFAULT_FRAMES
+    elif length_m is None:
+        n = int(n_frames)
+    elif n_frames is None:
+        n = int(length_m // spacing_m) + 1
+    else:
+        n = int(n_frames)
+        spacing_m = length_m / (n - 1) if n > 1 else spacing_m
+        interval_s = spacing_m / speed_mps
+    return n, spacing_m, interval_s
+
+
+def _altitude_profile(rng, alts: tuple, n: int, spacing_m: float) -> np.ndarray:
+    """Heights above ground of `n` frames: constant, or one smooth sine between (min, max)."""
+    s_along = np.arange(n) * spacing_m
+    if alts[1] > alts[0]:
+        period = max(s_along[-1], spacing_m) / rng.uniform(0.75, 2.0)
+        phase = rng.uniform(0, 2 * math.pi)
+        alt = (alts[0] + alts[1]) / 2 + (alts[1] - alts[0]) / 2 * np.sin(
+            2 * math.pi * s_along / period + phase)
+    else:
+        alt = np.full(n, alts[0])
+    return alt
+
+
+def _plan_path(pattern: str, area: tuple, rng, k: float, alt_low: float, hfov_deg: float,
+               speed_mps: float, interval_s: float, length_m, n_frames):
+    """(frame points, track azimuths, frames, spacing m, interval s) of the flight's pattern
+    over `area` (working CRS; `k` CRS units per metre)."""
+    spacing_m = speed_mps * interval_s
+    leg_m = (1 - SIDE_OVERLAP) * 2 * alt_low * math.tan(math.radians(hfov_deg) / 2)
+    perimeter_m = 2 * ((area[2] - area[0]) + (area[3] - area[1])) / k
+    if pattern == "straight":
+        path = _path_straight(area, rng)
+    elif pattern == "lawnmower":
+        path = _path_lawnmower(area, rng, leg_m * k)
+    else:
+        path = None
+    natural_m = _path_length(path) / k if path is not None else perimeter_m
+    n, spacing_m, interval_s = _frame_count(length_m, n_frames, natural_m, spacing_m,
+                                            speed_mps, interval_s)
+    if path is None:
+        path = _path_random(area, rng, spacing_m * k, spacing_m * max(n - 1, 1) * k)
+    pts, track_az = _sample_path(path, spacing_m * k, n)
+    return pts, track_az, n, spacing_m, interval_s
+
+
 def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
              length_m: Optional[float] = None, n_frames: Optional[int] = None,
              alt_m: Altitude = 120.0, hfov_deg: float = 60.0, size: tuple[int, int] = (640, 480),
@@ -777,24 +856,12 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
     out_dir, geotiff = Path(out_dir), Path(geotiff)
     alts = (float(alt_m), float(alt_m)) if np.isscalar(alt_m) else tuple(float(a) for a in alt_m)
     q = (int(jpeg_quality),) * 2 if np.isscalar(jpeg_quality) else tuple(map(int, jpeg_quality))
-    _check(pattern in ("straight", "lawnmower", "random"),
-           f"pattern={pattern!r}: use straight, lawnmower or random")
-    _check(len(alts) == 2 and 0 < alts[0] <= alts[1],
-           f"alt_m={alt_m!r}: give a positive height or (min, max) with min <= max")
-    _check(5.0 <= hfov_deg <= 150.0, f"hfov_deg={hfov_deg}: use a field of view in 5..150 degrees")
-    _check(len(size) == 2 and 8 <= size[0] <= 20000 and 8 <= size[1] <= 20000,
-           f"size={size!r}: give (width, height) in pixels, 8..20000")
-    _check(speed_mps > 0 and interval_s > 0, "speed_mps and interval_s must be positive")
-    _check(0 <= tilt_deg <= 30, f"tilt_deg={tilt_deg}: use 0..30 degrees")
-    _check(heading_noise_deg >= 0, "heading_noise_deg must be >= 0")
-    _check(-1.0 < distortion_k1 < 1.0, f"distortion_k1={distortion_k1}: use a value in (-1, 1)")
-    _check(len(q) == 2 and 1 <= q[0] <= q[1] <= 100, f"jpeg_quality={jpeg_quality!r}: use 1..100")
-    _check(n_frames is None or n_frames >= 1, f"n_frames={n_frames}: need at least one frame")
-    _check(length_m is None or length_m >= 0, f"length_m={length_m}: must be >= 0")
-    _check(margin_m is None or margin_m >= 0, f"margin_m={margin_m}: must be >= 0")
-    _check(0 <= attitude_noise_deg <= 10, f"attitude_noise_deg={attitude_noise_deg}: use 0..10")
-    _check(0 <= warp_m <= 100 and warp_wavelength_m > 0, "warp_m must be in 0..100 m and "
-           "warp_wavelength_m positive")
+    _check_args(pattern=pattern, alt_m=alt_m, alts=alts, hfov_deg=hfov_deg, size=size,
+                speed_mps=speed_mps, interval_s=interval_s, tilt_deg=tilt_deg,
+                heading_noise_deg=heading_noise_deg, distortion_k1=distortion_k1,
+                jpeg_quality=jpeg_quality, q=q, n_frames=n_frames, length_m=length_m,
+                margin_m=margin_m, attitude_noise_deg=attitude_noise_deg, warp_m=warp_m,
+                warp_wavelength_m=warp_wavelength_m)
     _check_out(out_dir, [geotiff] + ([Path(dem)] if dem else []), overwrite)
     warp = Warp(warp_m, warp_wavelength_m, seed) if warp_m > 0 else None
     ranges = _appearance_ranges(appearance)
@@ -813,42 +880,10 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
         area = _planning_area(src, work, margin * float(np.linalg.norm(j0, 2)))
         terrain = _terrain(dem, dem_scale, work, (bx0, by0, bx1, by1), src) if dem else None
 
-        spacing_m = speed_mps * interval_s
-        leg_m = (1 - SIDE_OVERLAP) * 2 * alts[0] * math.tan(math.radians(hfov_deg) / 2)
-        perimeter_m = 2 * ((area[2] - area[0]) + (area[3] - area[1])) / k
-        if pattern == "straight":
-            path = _path_straight(area, rng)
-        elif pattern == "lawnmower":
-            path = _path_lawnmower(area, rng, leg_m * k)
-        else:
-            path = None
-        natural_m = _path_length(path) / k if path is not None else perimeter_m
-        if length_m is None and n_frames is None:
-            n = int(natural_m // spacing_m) + 1
-            if n > MAX_DEFAULT_FRAMES:
-                logger.info("path of %.0f m capped at %d frames; pass length_m or n_frames for "
-                            "more", natural_m, MAX_DEFAULT_FRAMES)
-                n = MAX_DEFAULT_FRAMES
-        elif length_m is None:
-            n = int(n_frames)
-        elif n_frames is None:
-            n = int(length_m // spacing_m) + 1
-        else:
-            n = int(n_frames)
-            spacing_m = length_m / (n - 1) if n > 1 else spacing_m
-            interval_s = spacing_m / speed_mps
-        if path is None:
-            path = _path_random(area, rng, spacing_m * k, spacing_m * max(n - 1, 1) * k)
-        pts, track_az = _sample_path(path, spacing_m * k, n)
+        pts, track_az, n, spacing_m, interval_s = _plan_path(
+            pattern, area, rng, k, alts[0], hfov_deg, speed_mps, interval_s, length_m, n_frames)
 
-        s_along = np.arange(n) * spacing_m
-        if alts[1] > alts[0]:
-            period = max(s_along[-1], spacing_m) / rng.uniform(0.75, 2.0)
-            phase = rng.uniform(0, 2 * math.pi)
-            alt = (alts[0] + alts[1]) / 2 + (alts[1] - alts[0]) / 2 * np.sin(
-                2 * math.pi * s_along / period + phase)
-        else:
-            alt = np.full(n, alts[0])
+        alt = _altitude_profile(rng, alts, n, spacing_m)
         heading_noise = _smooth_noise(rng, n, heading_noise_deg, HEADING_RHO)
         tilts = rng.uniform(-tilt_deg, tilt_deg, (n, 2)) if tilt_deg > 0 else np.zeros((n, 2))
         logged = tilts + (rng.normal(0.0, attitude_noise_deg, (n, 2)) if attitude_noise_deg > 0
