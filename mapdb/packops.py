@@ -95,27 +95,14 @@ def write_rows(paths: Sequence[Path], src: np.ndarray, row: np.ndarray, out: Pat
     source), the index rebuilt (`manifest["build_args"]["index"]`) and `manifest` (counts,
     index and checksums filled in). `check_sources`: every source row is read, in order; compare
     each source dataset with its manifest checksum. `rewrite[name]` maps a block of a column."""
-    from mapdb import index as faiss_index
-
-    rewrite = rewrite or {}
     src, row = np.asarray(src, np.int64), np.asarray(row, np.int64)
     n = len(src)
     part = out.with_name(out.name + ".partial")
     files = [h5py.File(p, "r") for p in paths]
     g = None
     try:
-        names = row_datasets(files[0], files[0][P.JPEG_LENGTH].shape[0], paths[0])
-        layout = _layout(files[0], names)
-        for path, f in zip(paths[1:], files[1:]):
-            other = _layout(f, row_datasets(f, f[P.JPEG_LENGTH].shape[0], path))
-            if other != layout:
-                diff = sorted(set(other.items()) ^ set(layout.items()))
-                raise PackError(f"{path} and {paths[0]} hold different per-tile datasets "
-                                f"(/{diff[0][0]}: {_layout_text(layout, other, diff[0][0])}); "
-                                f"merge only packs of one build and one schema")
-        src_hash = {(s, x): hashlib.sha256() for s in range(len(files)) for x in
-                    names + [P.JPEG_BYTES]} if check_sources else {}
-        out_hash = {x: hashlib.sha256() for x in names + [P.JPEG_BYTES]}
+        names = _common_layout(paths, files)
+        hashes = _Hashes(names + [P.JPEG_BYTES], len(files), check_sources)
         part.unlink(missing_ok=True)
         g = h5py.File(part, "w", libver=P.LIBVER)
         for k, v in files[0].attrs.items():
@@ -123,72 +110,16 @@ def write_rows(paths: Sequence[Path], src: np.ndarray, row: np.ndarray, out: Pat
                 g.attrs[k] = v
         g.attrs["state"] = "partial"
         g.attrs["committed"] = n
-        # rows ---------------------------------------------------------------------------------
-        lengths = np.concatenate([f[P.JPEG_LENGTH][()] for f in files]) if files else None
+        lengths = np.concatenate([f[P.JPEG_LENGTH][()] for f in files])
         starts = np.cumsum([0] + [f[P.JPEG_LENGTH].shape[0] for f in files])
         out_len = lengths[starts[src] + row].astype(np.int64)
         offsets = np.concatenate([[0], np.cumsum(out_len)[:-1]]).astype("<i8")
         for x in names:
-            d0 = files[0][x]
-            d = g.create_dataset(x, shape=(n, *d0.shape[1:]), maxshape=(None, *d0.shape[1:]),
-                                 dtype=d0.dtype, chunks=d0.chunks or True,
-                                 compression=d0.compression,
-                                 compression_opts=d0.compression_opts, shuffle=d0.shuffle,
-                                 fletcher32=d0.fletcher32)
-            for k, v in d0.attrs.items():
-                d.attrs[k] = v
-            ds_of = [f[x] for f in files]
-            step = _block_rows(d0)
-            for a in range(0, n, step):
-                s, r = src[a:a + step], row[a:a + step]
-                block = _gather(ds_of, s, r)
-                for si in np.unique(s) if check_sources else ():
-                    src_hash[(int(si), x)].update(_le(block[s == si]))
-                if x == P.JPEG_OFFSET:
-                    block = offsets[a:a + step]
-                elif x in rewrite:
-                    block = rewrite[x](block)
-                d[a:a + len(block)] = block
-                out_hash[x].update(_le(np.asarray(block, d0.dtype)))
-        # the JPEG stream: the selected files back to back, read per run of rows -------------
-        blob = g.create_dataset(P.JPEG_BYTES, shape=(int(out_len.sum()),), maxshape=(None,),
-                                dtype="u1", chunks=files[0][P.JPEG_BYTES].chunks)
-        offs = [f[P.JPEG_OFFSET][()] for f in files]
-        lens = [f[P.JPEG_LENGTH][()] for f in files]
-        pos, j = 0, 0
-        while j < n:
-            s, k = int(src[j]), j  # a run: same source, consecutive rows, <= BLOCK_BYTES
-            nbytes = 0
-            while (k < n and int(src[k]) == s and row[k] - row[j] == k - j
-                   and nbytes < BLOCK_BYTES):
-                nbytes += int(lens[s][row[k]])
-                k += 1
-            b0 = int(offs[s][row[j]])
-            data = files[s][P.JPEG_BYTES][b0:b0 + nbytes]
-            blob[pos:pos + nbytes] = data
-            out_hash[P.JPEG_BYTES].update(data.tobytes())
-            if check_sources:
-                src_hash[(s, P.JPEG_BYTES)].update(data.tobytes())
-            pos, j = pos + nbytes, k
+            _copy_column(g, files, x, src, row, offsets, (rewrite or {}).get(x), hashes)
+        _copy_jpegs(g, files, src, row, int(out_len.sum()), hashes)
         if check_sources:
-            _check_source_hashes(paths, files, names + [P.JPEG_BYTES], src_hash)
-        # index, manifest ------------------------------------------------------------------------
-        desc = np.asarray(g[P.COLUMNS["global"][0]][()], np.float32)
-        idx = faiss_index.build_index(desc, manifest.get("build_args", {}).get("index", "auto"))
-        kind = faiss_index.index_kind(idx)
-        ids = g.create_dataset(P.INDEX, data=faiss_index.serialize(idx))
-        ids.attrs["kind"] = kind
-        g.flush()
-        checksums = {x: h.hexdigest() for x, h in out_hash.items()}
-        checksums[P.INDEX] = P.dataset_sha256(g[P.INDEX])
-        cand = g[P.COLUMNS["candidate"][0]]
-        g.attrs["last_candidate"] = int(cand[n - 1]) if n else -1
-        final = {**manifest, "checksums": checksums,
-                 "index": {"kind": kind, "ntotal": int(idx.ntotal)},
-                 "created": datetime.now(timezone.utc).isoformat(timespec="seconds")}
-        final["counts"] = {**final.get("counts", {}), "tiles": n}
-        g.attrs["manifest"] = P.dumps_manifest(final)
-        g.attrs["state"] = "complete"
+            _check_source_hashes(paths, files, names + [P.JPEG_BYTES], hashes.src)
+        _finish(g, manifest, hashes.out, n)
         g.close()
     except OSError as exc:
         raise write_error(exc, part) from None
@@ -200,6 +131,105 @@ def write_rows(paths: Sequence[Path], src: np.ndarray, row: np.ndarray, out: Pat
             part.unlink(missing_ok=True)
     os.replace(part, out)
     return out
+
+
+class _Hashes:
+    """sha256 of every dataset written (`out[name]`) and, when checking, of every source's
+    rows as read (`src[(source, name)]`)."""
+
+    def __init__(self, names: list[str], n_sources: int, check_sources: bool) -> None:
+        self.check = check_sources
+        self.out = {x: hashlib.sha256() for x in names}
+        self.src = {(s, x): hashlib.sha256() for s in range(n_sources) for x in names} \
+            if check_sources else {}
+
+
+def _common_layout(paths: Sequence[Path], files: list) -> list[str]:
+    """The per-tile datasets of the first pack, refused unless every pack holds the same."""
+    names = row_datasets(files[0], files[0][P.JPEG_LENGTH].shape[0], paths[0])
+    layout = _layout(files[0], names)
+    for path, f in zip(paths[1:], files[1:]):
+        other = _layout(f, row_datasets(f, f[P.JPEG_LENGTH].shape[0], path))
+        if other != layout:
+            diff = sorted(set(other.items()) ^ set(layout.items()))
+            raise PackError(f"{path} and {paths[0]} hold different per-tile datasets "
+                            f"(/{diff[0][0]}: {_layout_text(layout, other, diff[0][0])}); "
+                            f"merge only packs of one build and one schema")
+    return names
+
+
+def _copy_column(g, files: list, x: str, src: np.ndarray, row: np.ndarray,
+                 offsets: np.ndarray, rewrite, hashes: _Hashes) -> None:
+    """Dataset `x` of the selected rows, block by block, with the first pack's storage
+    settings; the JPEG offsets are the new stream's, `rewrite` maps a block."""
+    n = len(src)
+    d0 = files[0][x]
+    d = g.create_dataset(x, shape=(n, *d0.shape[1:]), maxshape=(None, *d0.shape[1:]),
+                         dtype=d0.dtype, chunks=d0.chunks or True, compression=d0.compression,
+                         compression_opts=d0.compression_opts, shuffle=d0.shuffle,
+                         fletcher32=d0.fletcher32)
+    for k, v in d0.attrs.items():
+        d.attrs[k] = v
+    ds_of = [f[x] for f in files]
+    step = _block_rows(d0)
+    for a in range(0, n, step):
+        s, r = src[a:a + step], row[a:a + step]
+        block = _gather(ds_of, s, r)
+        for si in np.unique(s) if hashes.check else ():
+            hashes.src[(int(si), x)].update(_le(block[s == si]))
+        if x == P.JPEG_OFFSET:
+            block = offsets[a:a + step]
+        elif rewrite is not None:
+            block = rewrite(block)
+        d[a:a + len(block)] = block
+        hashes.out[x].update(_le(np.asarray(block, d0.dtype)))
+
+
+def _copy_jpegs(g, files: list, src: np.ndarray, row: np.ndarray, total: int,
+                hashes: _Hashes) -> None:
+    """The JPEG stream: the selected files back to back, read per run of consecutive rows of
+    one source (at most BLOCK_BYTES)."""
+    n = len(src)
+    blob = g.create_dataset(P.JPEG_BYTES, shape=(total,), maxshape=(None,), dtype="u1",
+                            chunks=files[0][P.JPEG_BYTES].chunks)
+    offs = [f[P.JPEG_OFFSET][()] for f in files]
+    lens = [f[P.JPEG_LENGTH][()] for f in files]
+    pos, j = 0, 0
+    while j < n:
+        s, k = int(src[j]), j
+        nbytes = 0
+        while k < n and int(src[k]) == s and row[k] - row[j] == k - j and nbytes < BLOCK_BYTES:
+            nbytes += int(lens[s][row[k]])
+            k += 1
+        b0 = int(offs[s][row[j]])
+        data = files[s][P.JPEG_BYTES][b0:b0 + nbytes]
+        blob[pos:pos + nbytes] = data
+        hashes.out[P.JPEG_BYTES].update(data.tobytes())
+        if hashes.check:
+            hashes.src[(s, P.JPEG_BYTES)].update(data.tobytes())
+        pos, j = pos + nbytes, k
+
+
+def _finish(g, manifest: dict, out_hash: dict, n: int) -> None:
+    """The rebuilt FAISS index and the manifest (checksums, counts, index), then `complete`."""
+    from mapdb import index as faiss_index
+
+    desc = np.asarray(g[P.COLUMNS["global"][0]][()], np.float32)
+    idx = faiss_index.build_index(desc, manifest.get("build_args", {}).get("index", "auto"))
+    kind = faiss_index.index_kind(idx)
+    ids = g.create_dataset(P.INDEX, data=faiss_index.serialize(idx))
+    ids.attrs["kind"] = kind
+    g.flush()
+    checksums = {x: h.hexdigest() for x, h in out_hash.items()}
+    checksums[P.INDEX] = P.dataset_sha256(g[P.INDEX])
+    cand = g[P.COLUMNS["candidate"][0]]
+    g.attrs["last_candidate"] = int(cand[n - 1]) if n else -1
+    final = {**manifest, "checksums": checksums,
+             "index": {"kind": kind, "ntotal": int(idx.ntotal)},
+             "created": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+    final["counts"] = {**final.get("counts", {}), "tiles": n}
+    g.attrs["manifest"] = P.dumps_manifest(final)
+    g.attrs["state"] = "complete"
 
 
 def _check_source_hashes(paths, files, names, src_hash) -> None:
