@@ -406,27 +406,12 @@ def to_jsonable(obj):
     return obj
 
 
-def evaluate_files(fixes_csv: PathLike, flights: list[Path], json_out: Optional[PathLike] = None,
-                   plots_dir: Optional[PathLike] = None,
-                   map_path: Optional[PathLike] = None) -> dict:
-    """Score one fixes.csv against one or more flights (ground truth merged by image name).
-
-    Returns `metrics(...)` plus: fixes (path), flights (paths), n_unscored (fixes rows without
-    ground truth), per_flight {flight: metrics} when several flights are given, frames (the
-    per-frame records) and plots (written PNG paths). Writes the same as JSON to `json_out`.
-    """
+def _truths(flights: list[Path], outputs: dict) -> tuple[dict, dict, dict, dict]:
+    """Per flight its ground truth and tiles, and both merged over the flights (a frame in two
+    flights with two positions is refused)."""
     from mapdb.flight import read_flight
-    from mapdb.outputs import check_not_inputs, check_outputs, write_error
+    from mapdb.outputs import check_not_inputs
 
-    flights = [Path(f) for f in flights]
-    if not flights:
-        raise InputError("no flight given: pass the flight folder or CSV the fixes came from")
-    outputs = {"--json": json_out, "--plots": plots_dir}
-    # --json is replaced on every run (like the plots); it must not be an input or a plot
-    check_outputs(outputs, [Path(fixes_csv), *flights] + ([Path(map_path)] if map_path else []),
-                  folders={"--plots": PLOT_NAMES}, replace=["--json"],
-                  parents=["--json"])
-    fixes = read_fixes(fixes_csv)
     truths, tiles = {}, {}
     merged: dict[str, tuple[float, float]] = {}
     gt_tiles: dict[str, frozenset] = {}
@@ -442,6 +427,64 @@ def evaluate_files(fixes_csv: PathLike, flights: list[Path], json_out: Optional[
         merged.update(t)
         truths[fl], tiles[fl] = t, _flight_gt_tiles(fl)
         gt_tiles.update(tiles[fl])
+    return truths, tiles, merged, gt_tiles
+
+
+def _per_flight(fixes: list[dict], flights: list[Path], truths: dict, tiles: dict) -> dict:
+    per = {}
+    for fl in flights:
+        own = _match_names([str(r.get("image", "")) for r in fixes], truths[fl])
+        rows = [r for r in fixes if str(r.get("image", "")) in own]
+        per[str(fl)] = metrics(frame_errors(rows, truths[fl], tiles[fl]), rows)
+    return per
+
+
+def _add_times(per_frame: list[dict], flights: list[Path]) -> None:
+    """Each frame's time in its flight (`t_s`), for the plots' time axes."""
+    times: dict[str, float] = {}
+    for fl in flights:
+        times.update(flight_times(fl))
+    names = _match_names([p["image"] for p in per_frame], times)
+    for p in per_frame:
+        p["t_s"] = times.get(names.get(p["image"], ""))
+
+
+def _write_json(result: dict, json_out: Path) -> None:
+    """`result` as JSON, atomically (a temporary file renamed over the old one)."""
+    from mapdb.outputs import write_error
+
+    tmp = json_out.with_name(json_out.name + ".tmp")
+    try:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps(to_jsonable(result), indent=2, allow_nan=False) + "\n")
+        tmp.replace(json_out)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise write_error(exc, json_out, InputError, then="run the same command again") \
+            from None
+
+
+def evaluate_files(fixes_csv: PathLike, flights: list[Path], json_out: Optional[PathLike] = None,
+                   plots_dir: Optional[PathLike] = None,
+                   map_path: Optional[PathLike] = None) -> dict:
+    """Score one fixes.csv against one or more flights (ground truth merged by image name).
+
+    Returns `metrics(...)` plus: fixes (path), flights (paths), n_unscored (fixes rows without
+    ground truth), per_flight {flight: metrics} when several flights are given, frames (the
+    per-frame records) and plots (written PNG paths). Writes the same as JSON to `json_out`.
+    """
+    from mapdb.outputs import check_outputs
+
+    flights = [Path(f) for f in flights]
+    if not flights:
+        raise InputError("no flight given: pass the flight folder or CSV the fixes came from")
+    outputs = {"--json": json_out, "--plots": plots_dir}
+    # --json is replaced on every run (like the plots); it must not be an input or a plot
+    check_outputs(outputs, [Path(fixes_csv), *flights] + ([Path(map_path)] if map_path else []),
+                  folders={"--plots": PLOT_NAMES}, replace=["--json"],
+                  parents=["--json"])
+    fixes = read_fixes(fixes_csv)
+    truths, tiles, merged, gt_tiles = _truths(flights, outputs)
     per_frame = frame_errors(fixes, merged, gt_tiles)
     matched = set(_match_names([str(r.get("image", "")) for r in fixes], merged))
     n_unscored = sum(str(r.get("image", "")) not in matched for r in fixes)
@@ -459,33 +502,14 @@ def evaluate_files(fixes_csv: PathLike, flights: list[Path], json_out: Optional[
     result.update(fixes=str(fixes_csv), flights=[str(f) for f in flights], n_unscored=n_unscored,
                   n_bad_rows=n_bad)
     if len(flights) > 1:
-        per = {}
-        for fl in flights:
-            own = _match_names([str(r.get("image", "")) for r in fixes], truths[fl])
-            rows = [r for r in fixes if str(r.get("image", "")) in own]
-            per[str(fl)] = metrics(frame_errors(rows, truths[fl], tiles[fl]), rows)
-        result["per_flight"] = per
+        result["per_flight"] = _per_flight(fixes, flights, truths, tiles)
     if plots_dir is not None:
-        times: dict[str, float] = {}
-        for fl in flights:
-            times.update(flight_times(fl))
-        names = _match_names([p["image"] for p in per_frame], times)
-        for p in per_frame:
-            p["t_s"] = times.get(names.get(p["image"], ""))
+        _add_times(per_frame, flights)
     result["plots"] = [str(p) for p in plot(per_frame, Path(plots_dir), map_path)] \
         if plots_dir is not None else []
     result["frames"] = per_frame
     if json_out is not None:
-        json_out = Path(json_out)
-        tmp = json_out.with_name(json_out.name + ".tmp")
-        try:
-            json_out.parent.mkdir(parents=True, exist_ok=True)
-            tmp.write_text(json.dumps(to_jsonable(result), indent=2, allow_nan=False) + "\n")
-            tmp.replace(json_out)
-        except OSError as exc:
-            tmp.unlink(missing_ok=True)
-            raise write_error(exc, json_out, InputError, then="run the same command again") \
-                from None
+        _write_json(result, Path(json_out))
     return result
 
 
