@@ -229,6 +229,7 @@ def test_a_log_that_states_its_attitude_accuracy_is_trusted_that_much():
                       attitude_sigma_deg=stated)
         cp, why = solver.solve(SimpleNamespace(frame=frame, k=k, size=(640, 480)), None)
         assert cp is not None, why
+        assert cp.ground_xy == pytest.approx(tuple(np.mean(world[:, :2], axis=0)))
         sigmas[stated] = math.sqrt(cp.cov_en[0, 0])
     # at 1200 m the default 1 deg dominates what 200 points tell of the tilt; 0.1 deg does not
     assert sigmas[None] > 5.0 and sigmas[0.1] < 0.5 * sigmas[None]

@@ -57,6 +57,7 @@ class CameraPose:
     focal_estimated: bool  # ... estimated from the match, not given
     method: str
     cov_tilt: Optional[np.ndarray] = None  # (2, 2) covariance of (roll, pitch), degrees^2
+    ground_xy: Optional[tuple[float, float]] = None  # centroid of the matched map points
 
     @property
     def tilt_deg(self) -> float:
@@ -503,7 +504,6 @@ class CameraSolver:
         self.tile_px = int(pack.tile_px)
         self.tilt = TiltMemory(tuple(conf.free_tilt_sigmas_deg))
         self._pending: Optional[tuple[str, np.ndarray]] = None  # (frame, log-evidence)
-        self.centroid = np.zeros(2)  # the last solved candidate's matched ground, working CRS
 
     def new_flight(self) -> None:
         self.tilt.reset()
@@ -533,10 +533,16 @@ class CameraSolver:
         return img, np.column_stack([wx, wy, wz])
 
     def solve(self, shot, cand) -> tuple[Optional[CameraPose], str]:
-        """(pose, '') from the candidate's correspondences, or (None, why not)."""
+        """(pose, '') from the candidate's correspondences, or (None, why not); the pose knows
+        the centroid of the ground it matched (`ground_xy`)."""
+        import dataclasses
+
         img, world = self.correspondences(cand)
-        self.centroid = np.mean(world[:, :2], axis=0)  # the matched ground (for `apply`)
-        lf = LocalFrame.at(self.pack.crs, float(self.centroid[0]), float(self.centroid[1]))
+        centroid = tuple(float(v) for v in np.mean(world[:, :2], axis=0))
+        cp, why = self._solve(shot, img, world, LocalFrame.at(self.pack.crs, *centroid))
+        return (dataclasses.replace(cp, ground_xy=centroid), "") if cp is not None else (None, why)
+
+    def _solve(self, shot, img, world, lf: LocalFrame) -> tuple[Optional[CameraPose], str]:
         frame, k, c = shot.frame, shot.k, self.conf
         if k is None:
             cp = solve_unknown_focal(img, world, shot.size, lf)
@@ -596,7 +602,7 @@ class CameraSolver:
         fix.roll_deg, fix.pitch_deg = round(cp.roll_deg, 2), round(cp.pitch_deg, 2)
         fix.position = Position.CAMERA
         cov = cp.cov_en + self.conf.pose_floor_m ** 2 * np.eye(2)
-        cov = cov + disputed_scale_cov(height, shot.frame.alt_agl_m, (cp.x, cp.y), self.centroid)
+        cov = cov + disputed_scale_cov(height, shot.frame.alt_agl_m, (cp.x, cp.y), cp.ground_xy)
         fix.sigma_e_m, fix.sigma_n_m = (float(np.sqrt(cov[i, i])) for i in (0, 1))
         fix.cov_en_m2 = float(cov[0, 1])
         problem = self.implausible(shot.frame, cp, height)
