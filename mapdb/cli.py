@@ -717,6 +717,9 @@ def eval_cmd(fixes, flights, json_out, plots, map_path):
 @click.option("--seed", type=click.IntRange(0, 2**32 - 1), default=0, show_default=True)
 @click.option("--tilt", "tilt_deg", type=Bounded(0, 30), default=3.0, show_default=True,
               help="Camera roll and pitch drawn per frame in [-TILT, TILT] degrees (0 = nadir).")
+@click.option("--pitch", "pitch_deg", type=Bounded(-45, 45), default=0.0, show_default=True,
+              help="A constant camera pitch added to every frame, degrees (> 0 looks ahead of "
+              "the image top; 30 = a DJI gimbal at -60): an oblique camera.")
 @click.option("--attitude-noise", type=Bounded(0, 10), default=0.0, show_default=True,
               help="Noise (1-sigma, degrees) of the logged roll/pitch; the truth is kept too.")
 @click.option("--dem", type=click.Path(path_type=Path), default=None,
@@ -726,7 +729,7 @@ def eval_cmd(fixes, flights, json_out, plots, map_path):
 @overwrite_opt
 @clean_errors(interrupted="the frames rendered so far were removed; run the same command again")
 def simulate(geotiff, out_dir, pattern, length_m, n_frames, alt_m, hfov, size, seed, tilt_deg,
-             attitude_noise, dem, dem_scale, overwrite):
+             pitch_deg, attitude_noise, dem, dem_scale, overwrite):
     """Render the frames a downward camera would see over GEOTIFF, with ground truth.
 
     \b
@@ -743,7 +746,8 @@ def simulate(geotiff, out_dir, pattern, length_m, n_frames, alt_m, hfov, size, s
     csv_path = run_simulate(geotiff, out_dir, pattern=pattern, length_m=length_m, n_frames=n_frames,
                             alt_m=alt if len(alt) > 1 else alt[0], hfov_deg=hfov, size=(w, h),
                             seed=seed, overwrite=overwrite, tilt_deg=tilt_deg,
-                            attitude_noise_deg=attitude_noise, dem=dem, dem_scale=dem_scale)
+                            pitch_deg=pitch_deg, attitude_noise_deg=attitude_noise, dem=dem,
+                            dem_scale=dem_scale)
     click.echo(f"wrote {csv_path}")
 
 

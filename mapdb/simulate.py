@@ -610,12 +610,14 @@ def _sample_path(path: np.ndarray, spacing: float, n: int) -> tuple[np.ndarray, 
     return pts, az
 
 
-def _footprint_radius(camera: Camera, alt_max: float, tilt_deg: float) -> float:
-    """Largest ground distance (m) from the drone to a footprint corner, over all tilts."""
+def _footprint_radius(camera: Camera, alt_max: float, tilt_deg: float,
+                      pitch_deg: float = 0.0) -> float:
+    """Largest ground distance (m) from the drone to a footprint corner, over all tilts (about
+    a constant pitch `pitch_deg`)."""
     corners = camera.corner_rays()
     r = 0.0
     for roll in (-tilt_deg, 0.0, tilt_deg):
-        for pitch in (-tilt_deg, 0.0, tilt_deg):
+        for pitch in (pitch_deg - tilt_deg, pitch_deg, pitch_deg + tilt_deg):
             e, n = ground_offsets(corners, Pose(0.0, 0.0, alt_max, 0.0, roll, pitch))
             r = max(r, float(np.hypot(e, n).max()))
     return r
@@ -732,9 +734,15 @@ def _remove_partial(out_dir: Path, written: list, made: Optional[Path]) -> None:
                 d = d.parent
 
 
+def _half_vfov(hfov_deg: float, size) -> float:
+    """Half the vertical field of view (degrees) of a pinhole of `hfov_deg` across `size`."""
+    f = size[0] / (2 * math.tan(math.radians(hfov_deg) / 2))
+    return math.degrees(math.atan(size[1] / (2 * f)))
+
+
 def _check_args(*, pattern, alt_m, alts, hfov_deg, size, speed_mps, interval_s, tilt_deg,
-                heading_noise_deg, distortion_k1, jpeg_quality, q, n_frames, length_m, margin_m,
-                attitude_noise_deg, warp_m, warp_wavelength_m) -> None:
+                pitch_deg, heading_noise_deg, distortion_k1, jpeg_quality, q, n_frames,
+                length_m, margin_m, attitude_noise_deg, warp_m, warp_wavelength_m) -> None:
     """`simulate`'s arguments, refused with one line naming the bad one and its valid range."""
     _check(pattern in ("straight", "lawnmower", "random"),
            f"pattern={pattern!r}: use straight, lawnmower or random")
@@ -745,6 +753,11 @@ def _check_args(*, pattern, alt_m, alts, hfov_deg, size, speed_mps, interval_s, 
            f"size={size!r}: give (width, height) in pixels, 8..20000")
     _check(speed_mps > 0 and interval_s > 0, "speed_mps and interval_s must be positive")
     _check(0 <= tilt_deg <= 30, f"tilt_deg={tilt_deg}: use 0..30 degrees")
+    _check(abs(pitch_deg) + tilt_deg <= 45, f"pitch_deg={pitch_deg}: the camera may look at most "
+           "45 degrees off nadir (|pitch_deg| + tilt_deg)")
+    _check(abs(pitch_deg) + tilt_deg + _half_vfov(hfov_deg, size) < 80,
+           f"pitch_deg={pitch_deg}: the frame's top edge would look at the horizon; lower the "
+           "pitch or the field of view")
     _check(heading_noise_deg >= 0, "heading_noise_deg must be >= 0")
     _check(-1.0 < distortion_k1 < 1.0, f"distortion_k1={distortion_k1}: use a value in (-1, 1)")
     _check(len(q) == 2 and 1 <= q[0] <= q[1] <= 100, f"jpeg_quality={jpeg_quality!r}: use 1..100")
@@ -816,6 +829,7 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
              alt_m: Altitude = 120.0, hfov_deg: float = 60.0, size: tuple[int, int] = (640, 480),
              seed: int = 0, overwrite: bool = False, speed_mps: float = 10.0,
              interval_s: float = 1.0, heading_noise_deg: float = 5.0, tilt_deg: float = 3.0,
+             pitch_deg: float = 0.0,
              distortion_k1: float = 0.0, appearance: Optional[dict] = None,
              jpeg_quality: Union[int, Tuple[int, int]] = JPEG_QUALITY,
              margin_m: Optional[float] = None, attitude_noise_deg: float = 0.0,
@@ -832,7 +846,9 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
     alt_m: constant height above ground, or (min, max) for a smoothly varying one.
     heading_noise_deg: std of a smooth (AR(1)) deviation of the camera heading from the track.
     tilt_deg: roll and pitch drawn per frame uniformly in [-tilt, tilt], rendered as true
-      perspective. distortion_k1: radial distortion (see Camera).
+      perspective. pitch_deg: a constant pitch added to every frame's (mapdb convention: > 0
+      looks ahead of the image top; 30 = a DJI gimbal at -60), an oblique camera.
+      distortion_k1: radial distortion (see Camera).
     appearance: None = DEFAULT_APPEARANCE, i.e. per frame, uniformly: gain 0.7-1.3 (exposure),
       white_balance 0.9-1.1 (per channel), haze 0-0.3 (blend to grey-blue), blur 0-1.2 px
       (Gaussian sigma), noise 0-6 DN (Gaussian sigma). A dict = exactly the effects it names, each
@@ -858,6 +874,7 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
     q = (int(jpeg_quality),) * 2 if np.isscalar(jpeg_quality) else tuple(map(int, jpeg_quality))
     _check_args(pattern=pattern, alt_m=alt_m, alts=alts, hfov_deg=hfov_deg, size=size,
                 speed_mps=speed_mps, interval_s=interval_s, tilt_deg=tilt_deg,
+                pitch_deg=pitch_deg,
                 heading_noise_deg=heading_noise_deg, distortion_k1=distortion_k1,
                 jpeg_quality=jpeg_quality, q=q, n_frames=n_frames, length_m=length_m,
                 margin_m=margin_m, attitude_noise_deg=attitude_noise_deg, warp_m=warp_m,
@@ -871,7 +888,7 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
     with _open(geotiff) as src:
         work = working_crs(src)
         stretch = _stretch(src)
-        radius = _footprint_radius(camera, alts[1], tilt_deg)
+        radius = _footprint_radius(camera, alts[1], tilt_deg, pitch_deg)
         margin = radius * 1.02 + 1.0 if margin_m is None else float(margin_m)
         # metres -> working-CRS units near the map centre, for planning only (poses use exact J)
         bx0, by0, bx1, by1 = _planning_area(src, work, 0.0)
@@ -886,6 +903,7 @@ def simulate(geotiff: Path, out_dir: Path, *, pattern: str = "lawnmower",
         alt = _altitude_profile(rng, alts, n, spacing_m)
         heading_noise = _smooth_noise(rng, n, heading_noise_deg, HEADING_RHO)
         tilts = rng.uniform(-tilt_deg, tilt_deg, (n, 2)) if tilt_deg > 0 else np.zeros((n, 2))
+        tilts[:, 1] += pitch_deg
         logged = tilts + (rng.normal(0.0, attitude_noise_deg, (n, 2)) if attitude_noise_deg > 0
                           else 0.0)
 

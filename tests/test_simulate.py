@@ -230,6 +230,29 @@ def test_tilt_is_true_perspective_and_center_columns(make_geotiff, tmp_path):
     assert abs(top_step) > abs(bottom_step) * 1.1
 
 
+def test_an_oblique_camera_pitches_every_frame_and_stays_inside(make_geotiff, tmp_path):
+    """pitch_deg: a constant forward pitch (a gimbal at -60 is 30) plus the drawn tilt; the
+    footprint, far ahead of the drone, still lies inside the imagery."""
+    path = make_geotiff(size=(1024, 1024), res=0.5, origin=ORIGIN)
+    csv_path = simulate(path, tmp_path / "f", n_frames=5, alt_m=40.0, size=(128, 96), seed=4,
+                        tilt_deg=2.0, pitch_deg=30.0, appearance={})
+    rows = _rows(csv_path)
+    assert len(rows) == 5
+    for r in rows:
+        assert 28.0 - 1e-9 <= float(r["pitch_deg"]) <= 32.0 + 1e-9
+        assert abs(float(r["roll_deg"])) <= 2.0 + 1e-9
+        _, _, ahead = GEOD.inv(float(r["lon"]), float(r["lat"]), float(r["center_lon"]),
+                               float(r["center_lat"]))
+        assert ahead == pytest.approx(40.0 * math.tan(math.radians(float(r["pitch_deg"]))),
+                                      rel=0.05)
+    with pytest.raises(InputError, match="45 degrees off nadir"):
+        simulate(path, tmp_path / "g", n_frames=2, alt_m=20.0, size=(48, 36), tilt_deg=5.0,
+                 pitch_deg=42.0)
+    with pytest.raises(InputError, match="horizon"):
+        simulate(path, tmp_path / "g", n_frames=2, alt_m=20.0, size=(48, 36), tilt_deg=0.0,
+                 pitch_deg=45.0, hfov_deg=120.0)
+
+
 def test_frames_leaving_the_imagery_are_not_produced(make_geotiff, tmp_path, caplog):
     path = make_geotiff(size=(256, 256), res=0.5, origin=ORIGIN)
     cam = Camera(64, 48, 60.0)
