@@ -140,8 +140,10 @@ def to_tensor(images: Images, device: Union[str, torch.device] = "cpu") -> torch
 
 
 def extract_batch(model: nn.Module, images: Images,
-                  device: Union[str, torch.device] = "cpu") -> Dict[str, np.ndarray]:
-    """Run the backbone on a batch of equal-size RGB images.
+                  device: Union[str, torch.device] = "cpu",
+                  masks: Optional[np.ndarray] = None) -> Dict[str, np.ndarray]:
+    """Run the backbone on a batch of equal-size RGB images; `masks` (B, H, W) bool: the pixels
+    each global descriptor pools (a frame's valid area inside its padded crop; None: all).
 
     Returns
         global: (B, D) float32, L2-normalised
@@ -151,7 +153,11 @@ def extract_batch(model: nn.Module, images: Images,
         return {"global": np.zeros((0, model.global_dim), np.float32),
                 "dense": np.zeros((0, 0, 0, model.dense_dim), np.float16)}
     with torch.inference_mode():
-        out = model.extract(to_tensor(images, device))
+        if masks is None:
+            out = model.extract(to_tensor(images, device))
+        else:
+            out = model.extract(to_tensor(images, device),
+                                torch.from_numpy(np.ascontiguousarray(masks, bool)).to(device))
         glob = out["global"].float().cpu().numpy()
         dense = out["dense"].permute(0, 2, 3, 1).float().cpu().numpy()
     return {"global": glob.astype(np.float32), "dense": dense.astype(np.float16)}

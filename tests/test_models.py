@@ -112,6 +112,93 @@ def test_gem_is_power_mean():
     assert float(xfeat.gem(-x, 3.0)) < 1e-5  # clamped at ~0: negatives count as zero
 
 
+def test_weighted_gem_is_the_gem_of_the_weighted_cells():
+    from mapdb.models.pooling import cell_weights, gem
+
+    x = torch.rand(2, 5, 4, 6) + 0.1
+    w = torch.zeros(2, 1, 4, 6)
+    w[:, :, 1:3, 2:5] = 1.0
+    for signed in (False, True):
+        sub = gem(x[:, :, 1:3, 2:5], 6.0, signed=signed)
+        assert torch.allclose(gem(x, 6.0, signed=signed, weight=w), sub, atol=1e-5)
+    assert torch.allclose(gem(x, 3.0, weight=torch.ones(1, 1, 4, 6)), gem(x, 3.0), atol=1e-6)
+    assert float(gem(x, 3.0, weight=torch.zeros(1, 1, 4, 6)).max()) < 1e-5  # nothing to pool
+    mask = torch.zeros(1, 20, 30, dtype=torch.bool)
+    mask[:, :, :12] = True  # 12 px of a 30 px row: 1.5 of 3.75 cells of 8 px
+    cw = cell_weights(mask, 8, (3, 4))  # the 4th column lies over padding
+    assert cw.shape == (1, 1, 3, 4)
+    assert torch.allclose(cw[0, 0, 0], torch.tensor([1.0, 0.5, 0.0, 0.0]))
+    assert torch.allclose(cw[0, 0, 2], torch.tensor([0.5, 0.25, 0.0, 0.0]))  # rows 16..23 of 20
+
+
+@pytest.mark.parametrize("preset", ["xfeat", "geoembed"])
+def test_a_masked_global_descriptor_pools_only_the_masked_cells(preset):
+    """Pooled over a frame's own cells (random weights: the arithmetic, not the benefit), and a
+    full mask is the unmasked descriptor."""
+    from mapdb.models.pooling import cell_weights
+
+    model, _ = extract.load_backbone(preset, pretrained=False)
+    rng = np.random.default_rng(0)
+    imgs = rng.integers(0, 255, (2, 128, 256, 3), np.uint8)
+    mask = np.zeros((2, 128, 256), bool)
+    mask[:, :, :48] = True
+    masked = extract.extract_batch(model, imgs, masks=mask)["global"]
+    plain = extract.extract_batch(model, imgs)["global"]
+    full = extract.extract_batch(model, imgs, masks=np.ones((2, 128, 256), bool))["global"]
+    assert np.allclose(full, plain, atol=1e-5) and not np.allclose(masked, plain, atol=1e-4)
+    if preset == "xfeat":  # by hand: GeM of the stride-8 features over the left 6 cells
+        with torch.no_grad():
+            feats, _, _ = model.net(extract.to_tensor(imgs))
+            w = cell_weights(torch.from_numpy(mask), 8, feats.shape[-2:])
+            assert float(w[..., 6:].abs().max()) == 0.0 and float(w[..., :6].min()) == 1.0
+            ref = model.pool(feats[..., :6]).numpy()
+        assert np.allclose(masked, ref, atol=1e-5)
+
+
+@needs_xfeat
+def test_a_masked_descriptor_retrieves_a_padded_frame_better(shared_data):
+    """Real weights, real imagery: a 160 px view of LEVIR test_1_A in the middle of a 256 px
+    crop filled with its mean colour (as the query pads a rotated frame) finds its tile among
+    the 49 A tiles more often when the fill is not pooled."""
+    img = read_rgb(shared_data / "levir-austin" / "test_1_A_EPSG4326.tif")
+    model, _ = extract.load_backbone("xfeat")
+    starts = range(0, img.shape[0] - 256 + 1, 128)
+    tiles = [(r, c) for r in starts for c in starts]
+    index = extract.extract_batch(model, np.stack([img[r:r + 256, c:c + 256] for r, c in tiles]))
+    rng = np.random.default_rng(1)
+    crops, masks, centres = [], [], []
+    for _ in range(24):
+        r, c = (int(v) for v in rng.integers(0, img.shape[0] - 160, 2))
+        view = img[r:r + 160, c:c + 160]
+        crop = np.empty((256, 256, 3), np.uint8)
+        crop[:] = view.reshape(-1, 3).mean(0).astype(np.uint8)
+        crop[48:208, 48:208] = view
+        m = np.zeros((256, 256), bool)
+        m[48:208, 48:208] = True
+        crops.append(crop), masks.append(m), centres.append((r + 80, c + 80))
+
+    def hits(out) -> int:
+        best = np.argmax(out["global"] @ index["global"].T, axis=1)
+        return sum(np.hypot(tiles[b][0] + 128 - r, tiles[b][1] + 128 - c) <= 128
+                   for b, (r, c) in zip(best, centres))
+
+    plain = hits(extract.extract_batch(model, np.stack(crops)))
+    masked = hits(extract.extract_batch(model, np.stack(crops), masks=np.stack(masks)))
+    assert masked > plain, (masked, plain)
+
+
+def test_dinov2_masked_gem_half():
+    from mapdb.models import dinov2
+
+    model = dinov2.load("vits14", pretrained=False)
+    x = torch.rand(1, 3, 64, 64)
+    full = model.extract(x, torch.ones(1, 64, 64, dtype=torch.bool))["global"]
+    assert torch.allclose(full, model.extract(x)["global"], atol=1e-5)
+    half = torch.zeros(1, 64, 64, dtype=torch.bool)
+    half[:, :, :32] = True
+    assert not torch.allclose(model.extract(x, half)["global"], full, atol=1e-4)
+
+
 @needs_xfeat
 def test_xfeat_crop_retrieves_its_own_tile(shared_data):
     """Shifted 256 px crops of LEVIR test_1_A find the overlapping tile among the 49 A tiles."""

@@ -24,7 +24,7 @@ from torch import nn
 
 from mapdb import weights as weights_mod
 from mapdb.errors import InputError, WeightsError
-from mapdb.models.pooling import gem
+from mapdb.models.pooling import cell_weights, gem
 
 logger = logging.getLogger(__name__)
 
@@ -422,17 +422,24 @@ class DinoBackbone(nn.Module):
         return (x - self.mean) / self.std
 
     @torch.no_grad()
-    def extract(self, images: torch.Tensor) -> Dict[str, torch.Tensor]:
+    def extract(self, images: torch.Tensor,
+                mask: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+        """`mask` (B, H, W): the pixels the GeM half of the global descriptor pools (None:
+        all; the CLS token sees everything)."""
         feats = self.vit.forward_features(self.preprocess(images))
         patch = feats["patch"]  # (B, h, w, D)
-        pooled = F.normalize(gem(patch.flatten(1, 2), self.gem_p, dim=1, signed=True), dim=-1)
+        weight = None if mask is None else \
+            cell_weights(mask.to(patch.device), STRIDE, patch.shape[1:3]).flatten(1, 3)[..., None]
+        pooled = F.normalize(gem(patch.flatten(1, 2), self.gem_p, dim=1, signed=True,
+                                 weight=weight), dim=-1)
         cls = F.normalize(feats["cls"], dim=-1)
         glob = F.normalize(torch.cat([pooled, cls], dim=-1), dim=-1)
         dense = F.normalize(patch.permute(0, 3, 1, 2), dim=1).contiguous()
         return {"global": glob, "dense": dense}
 
-    def forward(self, images: torch.Tensor) -> Dict[str, torch.Tensor]:
-        return self.extract(images)
+    def forward(self, images: torch.Tensor,
+                mask: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+        return self.extract(images, mask)
 
 
 def load(arch: str = "vits14", weights: Optional[Union[str, Path]] = None, pretrained: bool = True,

@@ -20,7 +20,7 @@ import torch.nn.functional as F
 
 from mapdb import weights as weights_mod
 from mapdb.errors import InputError, WeightsError
-from mapdb.models.pooling import gem
+from mapdb.models.pooling import cell_weights, gem
 
 logger = logging.getLogger(__name__)
 
@@ -190,8 +190,10 @@ class GeoEmbedBackbone(nn.Module):
         self.encoder = encoder
         self.global_dim = encoder.embed_dim if self.conf["global_pool"] == "descriptor" else 512
 
-    def extract(self, images: torch.Tensor) -> Dict[str, torch.Tensor]:
-        """images: (B, 3, H, W) float in [0, 1], H, W >= 16.
+    def extract(self, images: torch.Tensor,
+                mask: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+        """images: (B, 3, H, W) float in [0, 1], H, W >= 16; mask (B, H, W): the pixels the
+        "gem" global descriptor pools (None: all; the network's own descriptor sees everything).
 
         Returns
             global: (B, global_dim) L2-normalised (256 for "descriptor", 512 for "gem")
@@ -214,15 +216,17 @@ class GeoEmbedBackbone(nn.Module):
             trunk = self.encoder.bb(to_input(cropped, dense_in))
         dense = F.normalize(trunk, dim=1)
         if self.conf["global_pool"] == "gem":
-            glob = F.normalize(gem(dense, float(self.conf["p"])), dim=1)
+            weight = None if mask is None else cell_weights(mask, 16, dense.shape[-2:])
+            glob = F.normalize(gem(dense, float(self.conf["p"]), weight=weight), dim=1)
         else:
             if desc is None:
                 desc = self.encoder(to_input(images, (IN_SIZE, IN_SIZE)))["descriptor"]
             glob = desc
         return {"global": glob, "dense": dense}
 
-    def forward(self, images: torch.Tensor) -> Dict[str, torch.Tensor]:
-        return self.extract(images)
+    def forward(self, images: torch.Tensor,
+                mask: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+        return self.extract(images, mask)
 
 
 def load(pretrained: bool = True, weights: Optional[Path] = None, device: Device = "cpu",

@@ -18,7 +18,7 @@ import torch.nn.functional as F
 
 from mapdb import weights as weights_mod
 from mapdb.errors import InputError
-from mapdb.models.pooling import gem, pad_to_multiple
+from mapdb.models.pooling import cell_weights, gem, pad_to_multiple
 
 logger = logging.getLogger(__name__)
 
@@ -178,15 +178,19 @@ class XFeatBackbone(nn.Module):
         self.net = net
         self.global_dim = 128 if self.conf["two_sided"] else 64
 
-    def pool(self, feats: torch.Tensor) -> torch.Tensor:
-        """(B, 64, h, w) stride-8 features -> (B, global_dim) L2-normalised global descriptor."""
+    def pool(self, feats: torch.Tensor, weight: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """(B, 64, h, w) stride-8 features -> (B, global_dim) L2-normalised global descriptor;
+        `weight` (B, 1, h, w): how much each cell counts (`pooling.cell_weights`)."""
         x = F.normalize(feats, dim=1) if self.conf["local_norm"] else feats
         p = float(self.conf["p"])
-        desc = torch.cat([gem(x, p), gem(-x, p)], dim=1) if self.conf["two_sided"] else gem(x, p)
+        desc = torch.cat([gem(x, p, weight=weight), gem(-x, p, weight=weight)], dim=1) \
+            if self.conf["two_sided"] else gem(x, p, weight=weight)
         return F.normalize(desc, dim=1)
 
-    def extract(self, images: torch.Tensor) -> Dict[str, torch.Tensor]:
-        """images: (B, 3, H, W) float in [0, 1], H, W >= 16.
+    def extract(self, images: torch.Tensor,
+                mask: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+        """images: (B, 3, H, W) float in [0, 1], H, W >= 16; mask (B, H, W): the pixels the
+        global descriptor pools (a frame's valid area; None: all).
 
         Returns
             global: (B, global_dim) L2-normalised GeM of the stride-8 features of the image
@@ -200,10 +204,12 @@ class XFeatBackbone(nn.Module):
         hd, wd = h // 16, w // 16
         feats = feats[..., : 2 * hd, : 2 * wd]
         dense = F.normalize(F.avg_pool2d(feats, 2, stride=2), dim=1)
-        return {"global": self.pool(feats), "dense": dense}
+        weight = None if mask is None else cell_weights(mask, 8, feats.shape[-2:])
+        return {"global": self.pool(feats, weight), "dense": dense}
 
-    def forward(self, images: torch.Tensor) -> Dict[str, torch.Tensor]:
-        return self.extract(images)
+    def forward(self, images: torch.Tensor,
+                mask: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+        return self.extract(images, mask)
 
 
 def load_backbone(pretrained: bool = True, weights: Optional[Path] = None, device: Device = "cpu",

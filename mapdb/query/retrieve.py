@@ -66,9 +66,13 @@ class Retriever:
         side = max(32, int(math.ceil(side / 32) * 32))
         crop, (ox, oy) = prepare.center_crop(prep, side)
         valid = prepare.crop_mask(prep.mask, (ox, oy), side)
-        if valid.any():  # the mean colour outside the frame biases GeM least
+        if valid.any():  # the mean colour outside the frame disturbs the features least
             crop[~valid] = crop[valid].mean(0).astype(np.uint8)
-        feats = extract.extract_batch(self.backbone, crop[None], device=self.device)
+        # the global descriptor pools the frame's cells only: a rotated or rectified frame
+        # fills half its square crop, and pooling the fill pulls every frame's descriptor
+        # towards the same flat patch (the right tile ranked ~20th instead of ~1st)
+        feats = extract.extract_batch(self.backbone, crop[None], device=self.device,
+                                      masks=valid[None] if valid.any() else None)
         dense = feats["dense"][0].astype(np.float32)  # (h, w, C)
         s = self.stride
         cell_valid = valid[s // 2::s, s // 2::s][:dense.shape[0], :dense.shape[1]]
