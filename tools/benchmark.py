@@ -144,13 +144,17 @@ def default_benchmarks(data: Path, frames: Optional[int] = None) -> list[Benchma
     lev_fixed_wing = _tilted(_levir_flight(b[0], n, 31), 10.0,  # bank / pitch up to 10 deg
                              alt_m=(120.0, 160.0))  # lower: the tilted footprint fits the image
     lev_gimbal = _tilted(_levir_flight(b[1], n, 32), 2.0)  # gimbal wobble up to 2 deg
+    # an oblique gimbal: pitched 30 deg forward (DJI -60), wobbling 2 deg; lower, so that the
+    # footprint (up to 55 deg off nadir at its far edge) fits the 512 m image
+    lev_oblique = _tilted(_levir_flight(b[3], n, 36), 2.0, alt_m=(110.0, 140.0), pitch_deg=30.0)
     naip_tilt = _tilted(_naip_flight(n, 33), 5.0, alt_m=(1000.0, 1800.0))
     return [
         Benchmark("levir-austin",
                   "pack: LEVIR-CD Austin test_1..4 A (earlier date), 0.5 m/px; flights rendered "
                   "from the B (later) images, 170-230 m AGL: nadir (test_1..4), tilted up to "
                   "10 deg (fixed wing, 120-160 m) and 2 deg (gimbal) with the attitude logged (0.5 deg "
-                  "noise) or withheld, and a long flight for the track",
+                  "noise) or withheld, an oblique gimbal pitched 30 deg forward (110-140 m, "
+                  "logged), and a long flight for the track",
                   a, {}, tuple(FlightSpec(f"test_{i + 1}", b[i], _levir_flight(b[i], n, i + 1))
                                for i in range(4)) + (
                       FlightSpec("tilt10 +att", b[0], lev_fixed_wing, methods=tm),
@@ -158,6 +162,7 @@ def default_benchmarks(data: Path, frames: Optional[int] = None) -> list[Benchma
                                  attitude=False),
                       FlightSpec("wobble2 +att", b[1], lev_gimbal, methods=tm),
                       FlightSpec("wobble2 no att", b[1], lev_gimbal, methods=tm, attitude=False),
+                      FlightSpec("oblique30 +att", b[3], lev_oblique, methods=tm),
                       FlightSpec(f"long {long_n}", b[2], {**_levir_flight(b[2], long_n, 34),
                                                           "length_m": 40.0 * (long_n - 1)},
                                  methods=tm))),
