@@ -608,3 +608,21 @@ def test_attitude_conventions_round_trip(scene, tmp_path):
             (float(t["roll_deg"]), float(t["pitch_deg"])), abs=1.5)
         assert yaw_diff(f.yaw_deg, t["yaw_deg"]) < 2.0
         assert f.alt_m == pytest.approx(100.0, rel=0.03)
+
+
+def test_an_oblique_gimbal_localizes_the_drone(scene, tmp_path):
+    """A camera pitched 30 deg forward (a DJI gimbal at -60), attitude logged: the frame is
+    rectified to a nadir view before matching and the fix is the drone, ~58 m behind the image
+    centre at 100 m."""
+    pack, flight, _ = scene
+    oblique = simulate(flight.parent.parent / "later.tif", tmp_path / "oblique", pattern="random",
+                       n_frames=3, alt_m=100.0, hfov_deg=60.0, size=(320, 240), tilt_deg=1.0,
+                       pitch_deg=30.0, seed=6)
+    truth = read_rows(oblique)
+    res = query(pack, oblique, tmp_path / "fixes.csv", threads=1, progress=False)
+    ok = [(f, t) for f, t in zip(res.fixes, truth) if f.ok]
+    assert len(ok) >= 2, [(f.status, f.message) for f in res.fixes]
+    for f, t in ok:
+        assert error_m({"lat": f.lat, "lon": f.lon}, t) < MAX_ERR_M
+        assert error_m({"lat": f.ground_lat, "lon": f.ground_lon}, t) > 40.0
+        assert f.pitch_deg == pytest.approx(float(t["pitch_deg"]), abs=1.5)
