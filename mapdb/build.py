@@ -471,10 +471,7 @@ def tile_rows(model, batch: list[tuple[int, Tile]], crs, device: str, enc: dict,
     from mapdb import extract, geo
 
     tiles = [t for _, t in batch]
-    masks = np.stack([t.mask for t in tiles])
-    # a map-edge tile's descriptor pools its valid pixels only, as a frame's does
-    feats = extract.extract_batch(model, np.stack([t.array for t in tiles]), device=device,
-                                  masks=None if masks.all() else masks)
+    feats = extract.extract_batch(model, np.stack([t.array for t in tiles]), device=device)
     t = [tl.transform for tl in tiles]
     return {
         "transform": np.array([[a.a, a.b, a.c, a.d, a.e, a.f] for a in t], np.float64),

@@ -134,24 +134,6 @@ def test_index_returns_each_tile_for_its_own_descriptor(reference):
     assert (scores[:, 1] < scores[:, 0]).all()  # no duplicate descriptors among distinct tiles
 
 
-def test_a_map_edge_tile_is_described_by_its_valid_pixels(reference):
-    """A tile partly off the map: its global descriptor pools only its valid cells, as a
-    frame's does (checked against the decoded tile: JPEG, so to a cosine, not bit for bit)."""
-    from mapdb import extract
-
-    with Pack(reference) as p:
-        model, _ = extract.load_backbone(p.manifest["build_args"]["preset"])
-        partial = [i for i in range(len(p)) if not p.tile(i).mask.all()]
-        assert partial, "the reference mosaic should leave some tiles partly off the map"
-        desc = p.global_desc()
-        for i in partial[:3]:
-            t = p.tile(i)
-            masked = extract.extract_batch(model, t.array[None], masks=t.mask[None])["global"][0]
-            plain = extract.extract_batch(model, t.array[None])["global"][0]
-            assert desc[i] @ masked > max(0.99, desc[i] @ plain), (i, desc[i] @ masked,
-                                                                   desc[i] @ plain)
-
-
 def test_stored_tiles_show_the_ground_their_transform_says(mosaic, reference):
     with rasterio.open(mosaic) as src:
         rgb, tr = src.read().transpose(1, 2, 0), src.transform
