@@ -163,6 +163,32 @@ def build(inputs: Sequence[Path], pack: Path, *, executor: str = "inline",
         return build_pack(inputs, pack, session=sess, **kwargs)
 
 
+def _check_args(tile_px: int, overlap: float, batch_size: int) -> None:
+    """Refuse bad sizes before any file is opened."""
+    from mapdb import tiling
+
+    if tile_px < 64 or tile_px % 32:
+        raise InputError(f"--tile-px must be a multiple of 32 and >= 64, got {tile_px}")
+    tiling.stride_px(tile_px, overlap)  # the one overlap check
+    if batch_size < 1:
+        raise InputError(f"--batch-size must be at least 1, got {batch_size}")
+
+
+def _open_dem(dem: Optional[Path], dem_scale: float, mosaics, wcrs):
+    """The terrain model of a build (None without `dem`), refused unless it covers the inputs."""
+    if dem is None:
+        return None
+    from mapdb import terrain
+
+    terrain_dem = terrain.open_dem(Path(dem), dem_scale)
+    terrain.check_covers(terrain_dem, wcrs, *_footprint_points(mosaics, wcrs))
+    return terrain_dem
+
+
+def _str(path: Optional[Path]) -> Optional[str]:
+    return None if path is None else str(path)
+
+
 def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
           gsd: Optional[list[float]] = None, tile_px: int = 512, overlap: float = 0.5,
           min_valid: float = 0.5, bands: Optional[list[int]] = None, preset: str = "xfeat",
@@ -197,11 +223,7 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
                   inputs + [Path(p) for p in (dem, weights) if p is not None],
                   overwrite=overwrite, keep=["-o (partial)"], error=PackError,
                   exists_error=PackExistsError)
-    if tile_px < 64 or tile_px % 32:
-        raise InputError(f"--tile-px must be a multiple of 32 and >= 64, got {tile_px}")
-    tiling.stride_px(tile_px, overlap)  # the one overlap check, before any file is opened
-    if batch_size < 1:
-        raise InputError(f"--batch-size must be at least 1, got {batch_size}")
+    _check_args(tile_px, overlap, batch_size)
     enc = resolve_encoding(compact, dense_dtype, image_format, jpeg_quality, chroma)
     jpeg_quality = enc["jpeg_quality"]
 
@@ -214,12 +236,7 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
         counts = [-(-c // int(shard[1])) for c in counts]
     _plan(counts, gsds, tile_px, batch_size, minfo, pack, force)  # before any list of tiles
     specs = tiling.plan_tiles(mosaics, wcrs, gsds, tile_px, overlap, bounds_lonlat)
-    terrain_dem = None
-    if dem is not None:
-        from mapdb import terrain
-
-        terrain_dem = terrain.open_dem(Path(dem), dem_scale)
-        terrain.check_covers(terrain_dem, wcrs, *_footprint_points(mosaics, wcrs))
+    terrain_dem = _open_dem(dem, dem_scale, mosaics, wcrs)
     extract.set_threads(threads)
 
     build_args = {"crs": crs, "gsd": gsds, "tile_px": tile_px, "overlap": overlap,
@@ -228,8 +245,7 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
                   "jpeg_quality": jpeg_quality, "compact": compact,
                   "dense_dtype": enc["dense_dtype"], "image_format": enc["image_format"],
                   "chroma": enc["chroma"],
-                  "dem": None if dem is None else str(dem), "dem_scale": dem_scale}
-    dense_cells = tile_px // minfo["dense_stride"]
+                  "dem": _str(dem), "dem_scale": dem_scale}
     lo, hi = 0, len(specs)
     if shard is not None:  # in build_args and the manifest, hence in the fingerprint
         lo, hi = shard_range(len(specs), *shard)
@@ -246,9 +262,9 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     part = partial_path(pack)
     try:
         writer = PackWriter.open(part, manifest, tile_px=tile_px, global_dim=minfo["global_dim"],
-                                 dense_shape=(dense_cells, dense_cells, minfo["dense_dim"]),
-                                 fingerprint=fp, height_grid=_grid(terrain_dem),
-                                 dense_dtype=enc["dense_dtype"])
+                                 dense_shape=(tile_px // minfo["dense_stride"],) * 2
+                                 + (minfo["dense_dim"],), fingerprint=fp,
+                                 height_grid=_grid(terrain_dem), dense_dtype=enc["dense_dtype"])
     except OSError as exc:
         raise write_error(exc, part) from None
     start = max(writer.last_candidate + 1, lo)
@@ -265,9 +281,8 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
             job = distributed.Job(
                 mosaics=tuple(mosaics), crs_wkt=wcrs.to_wkt(), gsds=tuple(gsds), tile_px=tile_px,
                 min_valid=min_valid, source_valid_px=source_valid_px, preset=preset,
-                weights=None if weights is None else str(weights), device=device,
-                pretrained=pretrained, threads=threads, jpeg_quality=jpeg_quality, encoding=enc,
-                dem=None if dem is None else str(dem), dem_scale=dem_scale,
+                weights=_str(weights), device=device, pretrained=pretrained, threads=threads,
+                jpeg_quality=jpeg_quality, encoding=enc, dem=_str(dem), dem_scale=dem_scale,
                 batch_size=batch_size, models=manifest["models"], mapdb_version=__version__)
             _build_distributed(writer, session, job, todo, chunk_tiles, bar)
         elif todo:
