@@ -304,8 +304,10 @@ def sample_place(place: Place, conf: PairConf, rng: np.random.Generator):
             s.close()
 
 
-def _one_frame(src, stretch, work, area, specs, conf: PairConf, g, ranges, rng, tile_img,
-               group) -> list[RawPair]:
+def render_random_frame(src, stretch, work, area: Box, conf: PairConf, g: float, ranges,
+                        rng) -> Optional[tuple[np.ndarray, tuple[float, float]]]:
+    """A frame of `src` at a random place of `area` (gsd about g, yaw, tilt and appearance drawn
+    from conf's ranges) and its centre's ground point; None when it falls off the data."""
     from mapdb import simulate
 
     x = rng.uniform(area[0], area[2])
@@ -317,9 +319,17 @@ def _one_frame(src, stretch, work, area, specs, conf: PairConf, g, ranges, rng, 
                          rng.uniform(-conf.tilt_deg, conf.tilt_deg))
     img, _ = simulate.render_frame(src, work, pose, cam, stretch)
     if img is None:
-        return []
+        return None
     frame = simulate.apply_appearance(img, simulate.draw_appearance(rng, ranges), rng)
-    cx, cy = simulate.ground_point(work, pose)
+    return frame, simulate.ground_point(work, pose)
+
+
+def _one_frame(src, stretch, work, area, specs, conf: PairConf, g, ranges, rng, tile_img,
+               group) -> list[RawPair]:
+    shot = render_random_frame(src, stretch, work, area, conf, g, ranges, rng)
+    if shot is None:
+        return []
+    frame, (cx, cy) = shot
     pos = [k for k, t in enumerate(specs) if contains(work, t, cx, cy, conf.edge_px)]
     neg = [k for k, t in enumerate(specs) if not contains(work, t, cx, cy, -conf.edge_px)]
     if not pos or len(neg) < conf.negatives:
