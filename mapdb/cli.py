@@ -559,9 +559,9 @@ def _messages(text: str) -> tuple:
 @click.option("--gps-satellites", type=click.IntRange(0, 60), default=10, show_default=True,
               help="Satellite count GPS_INPUT and GGA report (mapdb sees none; an EKF inflates "
               "the accuracy of a GPS with 5 or fewer).")
-@click.option("--min-confidence", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+@click.option("--min-confidence", type=click.FloatRange(0, 1), default=0.5, show_default=True,
               help="Send only ok fixes at least this likely to be within 25 m (their confidence); "
-              "the others still go to --fixes.")
+              "the others still go to --fixes. 0 sends every ok fix.")
 @click.option("--mount", type=click.Choice(["gimbal", "fixed"]), default="gimbal",
               show_default=True, help="Camera on a nadir gimbal (heading from the autopilot) or "
               "fixed to the body (its whole attitude).")

@@ -147,3 +147,23 @@ def test_min_confidence_holds_unlikely_fixes_back_from_the_link_but_not_from_the
         rx.close()
     with open(tmp_path / "fixes.csv", newline="") as f:
         assert [r["image"] for r in csv.DictReader(f)] == ["weak.jpg", "strong.jpg"]
+
+
+def test_by_default_a_fix_more_likely_wrong_than_right_is_not_sent(tmp_path):
+    """A chance match at the wrong place can carry a tight ellipse; its confidence is what says
+    so, and the autopilot never sees it (0 sends everything)."""
+    from dataclasses import replace
+
+    from mapdb.link import DEFAULT_MIN_CONFIDENCE, _Outputs
+
+    assert DEFAULT_MIN_CONFIDENCE == 0.5
+    outs = _Outputs(None, None, None, False, None, 10)
+    try:
+        assert outs.held_back(replace(a_fix(), confidence=0.07, sigma_e_m=10.0, sigma_n_m=10.0))
+        assert not outs.held_back(replace(a_fix(), confidence=0.6))
+        assert not outs.held_back(replace(a_fix(), confidence=None))  # no model: not withheld
+    finally:
+        outs.close()
+    every = _Outputs(None, None, None, False, None, 10, min_confidence=0.0)
+    assert not every.held_back(replace(a_fix(), confidence=0.07))
+    every.close()

@@ -58,6 +58,13 @@ class CameraOptions:
 
         return intrinsics.apply([frame], self.hfov_deg, self.focal_px, self.camera_file)[0]
 
+# An ok fix more likely wrong than right (its calibrated confidence: P(within 25 m)) is not sent:
+# an autopilot weighs a fix by its accuracy field, which says how well the pose fits the place
+# it matched, not whether that place is the right one (a chance match at the wrong place can
+# carry a tight ellipse). Withholding a right fix costs one update; sending a wrong one can
+# pull the estimate kilometres away. 0 sends every ok fix.
+DEFAULT_MIN_CONFIDENCE = 0.5
+
 
 @dataclass
 class RunResult:
@@ -73,7 +80,7 @@ class _Outputs:
 
     def __init__(self, mavlink: Optional[MavlinkOptions], nmea: Optional[str],
                  fixes_path: Optional[Path], profile: bool, ground_amsl_m: Optional[float],
-                 satellites: int, min_confidence: float = 0.0):
+                 satellites: int, min_confidence: float = DEFAULT_MIN_CONFIDENCE):
         from mapdb.link.nmea import NmeaOut
         from mapdb.query.output import FixWriter
 
@@ -193,7 +200,8 @@ def run(pack: Path, source: Union[str, Path], *, conf: Union[Mapping[str, Any], 
         log: Optional[Path] = None, time_offset_s: Optional[float] = None,
         mavlink: Optional[MavlinkOptions] = None,
         nmea: Optional[str] = None, ground_amsl_m: Optional[float] = None,
-        gps_satellites: int = NOMINAL_SATELLITES, min_confidence: float = 0.0,
+        gps_satellites: int = NOMINAL_SATELLITES,
+        min_confidence: float = DEFAULT_MIN_CONFIDENCE,
         fixes_path: Optional[Path] = None, geojson: Optional[Path] = None,
         kml: Optional[Path] = None, gpx: Optional[Path] = None, stats_path: Optional[Path] = None,
         profile: bool = False, keep_all: bool = False, existing: bool = False,
