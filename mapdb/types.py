@@ -199,6 +199,7 @@ class Fix:
     sigma_n_m: Optional[float] = None
     cov_en_m2: Optional[float] = None  # east-north covariance, m^2
     confidence: Optional[float] = None  # probability that the fix is within 25 m
+    alt_amsl_m: Optional[float] = None  # camera height in the DEM's datum (DEM packs only)
     ms: dict = field(default_factory=dict)  # per-stage milliseconds (written with --profile)
     message: str = ""  # human detail for a failure, logged, not a CSV column
 

@@ -312,6 +312,9 @@ def test_gps_altitude_sources_in_order():
     assert gps_altitude(a_fix(alt_m=None), opts, 515.5)[0] == 515.5  # the fix has no height
     assert gps_altitude(fix, bare, None) == (None, None)
     assert gps_altitude(fix, bare, float("nan")) == (None, None)
+    dem = a_fix(alt_amsl_m=733.2)  # a DEM pack gives the camera's height in its datum
+    assert gps_altitude(dem, bare, 515.5) == (733.2, "the fix's height in the pack's DEM datum")
+    assert gps_altitude(dem, opts, 515.5)[0] == pytest.approx(520.4)  # --ground-amsl first
     for bad in (dict(satellites=300), dict(position_prior_m=0.0)):
         with pytest.raises(LinkError):
             MavlinkOptions("udpout:127.0.0.1:14550", **bad)

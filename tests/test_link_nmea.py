@@ -63,6 +63,8 @@ def test_unknown_altitude_and_accuracy():
     assert g[8] == "5.0" and g[9] == g[10] == ""  # 25 m conservative accuracy, no MSL height
     g = parse(sentences(f, WHEN, ground_amsl_m=402.0).split("\r\n")[0] + "\r\n")
     assert g[9] == "520.4"
+    g = parse(sentences(a_fix(alt_amsl_m=733.25), WHEN).split("\r\n")[0] + "\r\n")
+    assert (g[9], g[10]) == ("733.2", "M")  # a DEM pack's height of the camera
 
 
 def test_targets_parse():

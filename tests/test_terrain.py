@@ -182,4 +182,9 @@ def test_poses_over_relief_end_to_end(tmp_path):
         err = geod.inv(float(r["lon"]), float(r["lat"]), f.lon, f.lat)[2]
         assert err < 3.0, (f.image, err)
         assert f.alt_m == pytest.approx(float(r["alt_agl_m"]), rel=0.03), (f.image, f.alt_m)
+        # the camera's height in the DEM's datum: terrain under it + its height above it
+        assert f.alt_amsl_m == pytest.approx(float(r["alt_amsl_m"]), abs=3.0), f.image
         assert f.position.value == "camera"
+    written = {r["image"]: r for r in csv.DictReader(open(tmp_path / "fixes.csv", newline=""))}
+    assert all(float(written[f.image]["alt_amsl_m"]) == pytest.approx(f.alt_amsl_m, abs=0.01)
+               for f, _ in ok)

@@ -3,7 +3,8 @@
 Out, per `ok` fix (`send`), the messages named in `MavlinkOptions.messages`:
 - GPS_INPUT: the fix as a GPS (ArduPilot GPS type 14). time_usec = the frame's capture time
   (UNIX us), GPS week / week ms from it; lat/lon; alt = `ground_amsl_m` + the fix's height
-  above the map when both are known, else the autopilot's own altitude (GLOBAL_POSITION_INT.alt)
+  above the map when both are known, else the camera's height in a DEM pack's datum
+  (`alt_amsl_m`), else the autopilot's own altitude (GLOBAL_POSITION_INT.alt)
   at the capture time (fix_type 3 either way: ArduPilot's EKF3 and PX4's EKF2 drop a GPS below
   a 3D fix; with height from the barometer, `EK3_SRC1_POSZ` = 1, the echoed altitude is not
   fused), else ignored (fix_type 2, said once in the log); horiz_accuracy = 1-sigma of the covariance's major axis
@@ -148,10 +149,13 @@ def vehicle_attitude(fix: Fix, opts: MavlinkOptions) -> Optional[tuple[float, fl
 def gps_altitude(fix: Fix, opts: MavlinkOptions,
                  autopilot_amsl_m: Optional[float] = None) -> tuple[Optional[float], Optional[str]]:
     """(GPS_INPUT altitude AMSL m, where it came from), (None, None) without one: the map
-    surface's height plus the fix's height above it, else the autopilot's own altitude at the
-    capture time."""
+    surface's height (`--ground-amsl`) plus the fix's height above it, else the camera's height
+    in a DEM pack's datum (MSL for SRTM / Copernicus heights), else the autopilot's own altitude
+    at the capture time."""
     if opts.ground_amsl_m is not None and fix.alt_m is not None:
         return opts.ground_amsl_m + fix.alt_m, "the map surface + the fix's height"
+    if fix.alt_amsl_m is not None:
+        return fix.alt_amsl_m, "the fix's height in the pack's DEM datum"
     if autopilot_amsl_m is not None and math.isfinite(autopilot_amsl_m):
         return float(autopilot_amsl_m), "the autopilot's own altitude"
     return None, None

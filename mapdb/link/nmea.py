@@ -5,7 +5,8 @@ Targets (`--nmea`): `udp:HOST:PORT` (one datagram per fix, both sentences), or a
 baud). Talker GP; time = the frame's capture time (UTC); GGA quality 1 (a GPS fix, what
 receivers expect; `quality=6` says 'estimated'), a nominal satellite count (10, as GPS_INPUT's:
 an EKF inflates a GPS with few), HDOP = accuracy / 5 m, altitude
-above MSL only when the map surface's height is given; RMC status A, mode A, speed and course
+above MSL only when the map surface's height is given (`--ground-amsl`) or the pack's DEM gives
+the camera's (`alt_amsl_m`); RMC status A, mode A, speed and course
 empty (a single fix does not measure them). Only ok fixes are sent: a receiver sees a gap, not
 a made-up position, when a frame cannot be localized. A failed write is logged, never raised.
 """
@@ -77,7 +78,8 @@ def sentences(fix: Fix, unix_s: float, unknown_accuracy_m: float = 25.0,
               ground_amsl_m: Optional[float] = None, quality: int = 1,
               satellites: int = NOMINAL_SATELLITES) -> str:
     """GGA + RMC of an ok fix."""
-    alt = None if ground_amsl_m is None or fix.alt_m is None else ground_amsl_m + fix.alt_m
+    alt = fix.alt_amsl_m if ground_amsl_m is None or fix.alt_m is None \
+        else ground_amsl_m + fix.alt_m  # else the DEM pack's height of the camera, if any
     acc = horizontal_accuracy(fix, unknown_accuracy_m)
     return gga(fix, unix_s, acc, alt, quality, satellites) + rmc(fix, unix_s)
 

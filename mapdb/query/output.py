@@ -24,7 +24,7 @@ from mapdb.types import Fix, Position, Status
 
 FIX_COLUMNS = ["image", "status", "lat", "lon", "x", "y", "crs", "yaw_deg", "inliers", "score",
                "tile", "ms_total", "alt_m", "roll_deg", "pitch_deg", "ground_lat", "ground_lon",
-               "position", "sigma_e_m", "sigma_n_m", "cov_en_m2", "confidence"]
+               "position", "sigma_e_m", "sigma_n_m", "cov_en_m2", "confidence", "alt_amsl_m"]
 STAGES = ["load", "prepare", "retrieve", "rerank", "coarse", "tile", "fine", "pose"]
 _DEG = "{:.8f}"
 
@@ -50,7 +50,8 @@ def fix_row(fx: Fix, profile: bool = False) -> list[str]:
            _num(fx.ground_lat, _DEG), _num(fx.ground_lon, _DEG),
            fx.position.value if fx.position is not None else "",
            _num(fx.sigma_e_m, "{:.2f}"), _num(fx.sigma_n_m, "{:.2f}"),
-           _num(fx.cov_en_m2, "{:.3f}"), _num(fx.confidence, "{:.3f}")]
+           _num(fx.cov_en_m2, "{:.3f}"), _num(fx.confidence, "{:.3f}"),
+           _num(fx.alt_amsl_m, "{:.2f}")]
     if profile:
         row += [str(round(fx.ms.get(s, 0.0), 1)) for s in STAGES]
     return row
@@ -74,7 +75,7 @@ def parse_fix(row: dict) -> Fix:
             ground_lat=_float(row["ground_lat"]), ground_lon=_float(row["ground_lon"]),
             position=Position(pos) if pos else None, sigma_e_m=_float(row["sigma_e_m"]),
             sigma_n_m=_float(row["sigma_n_m"]), cov_en_m2=_float(row["cov_en_m2"]),
-            confidence=_float(row["confidence"]))
+            confidence=_float(row["confidence"]), alt_amsl_m=_float(row["alt_amsl_m"]))
     except (KeyError, ValueError) as exc:
         raise InputError(f"bad fixes.csv row {row.get('image')!r} ({exc})") from None
 

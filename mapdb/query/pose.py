@@ -561,9 +561,11 @@ class CameraSolver:
                 self._pending = (frame.name, log_z)
         return (cp, "") if cp is not None else (None, "the camera pose did not solve")
 
-    def height_above_ground(self, cp: CameraPose, level: int) -> float:
+    def height_above_ground(self, cp: CameraPose, level: int) -> tuple[float, Optional[float]]:
+        """(height above the map surface under the camera, height in the DEM's datum or None
+        without a DEM)."""
         ground = self.tiles.height_at(cp.x, cp.y, level)  # terrain under the camera
-        return cp.height_m - (ground or 0.0)
+        return cp.height_m - (ground or 0.0), (cp.height_m if ground is not None else None)
 
     def implausible(self, frame, cp: CameraPose, height: float) -> str:
         """Why a solved pose cannot be the camera's (below ground, or far from the logged height
@@ -596,9 +598,10 @@ class CameraSolver:
             logging.getLogger(__name__).info("%s: %s; reporting the image centre", fix.image, why)
             return
         lon, lat = (float(v[0]) for v in geo.to_lonlat([cp.x], [cp.y], self.pack.crs))
-        height = self.height_above_ground(cp, cand.level)
+        height, datum_height = self.height_above_ground(cp, cand.level)
         fix.lat, fix.lon, fix.x, fix.y = lat, lon, cp.x, cp.y
         fix.alt_m, fix.yaw_deg = round(height, 2), round(cp.yaw_deg, 2)
+        fix.alt_amsl_m = None if datum_height is None else round(datum_height, 2)
         fix.roll_deg, fix.pitch_deg = round(cp.roll_deg, 2), round(cp.pitch_deg, 2)
         fix.position = Position.CAMERA
         cov = cp.cov_en + self.conf.pose_floor_m ** 2 * np.eye(2)
