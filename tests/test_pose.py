@@ -244,3 +244,71 @@ def test_a_disputed_height_widens_the_ellipse_along_the_lever_arm():
     assert math.sqrt(c[0, 0]) == pytest.approx(0.29 * 260.0) and c[1, 1] == pytest.approx(0.0)
     assert np.all(np.linalg.eigvalsh(pose.disputed_scale_cov(900.0, 1000.0, (0, 0), (30, 40)))
                   >= -1e-9)
+
+
+@pytest.mark.parametrize("kappa_true", [1.0, 10.0])
+def test_the_flights_kappa_comes_from_its_tilts_against_the_log(kappa_true):
+    """d ~ N(0, kappa^2 C + s^2 I): image-only tilts that stray from the log by what their own
+    residuals say (a map of the flight's date) bring kappa down from the calibrated 6.1, tilts
+    that stray ten times more (a misregistered map) take it up; a few fixes move it little."""
+    rng = np.random.default_rng(int(kappa_true))
+    memory = pose.KappaMemory(6.1)
+    assert memory.kappa() == 6.1
+    cov = np.diag([0.15, 0.1]) ** 2  # the image-only tilt's own covariance, deg^2
+    s = 0.5  # the log's attitude noise
+    for i in range(40):
+        d = rng.multivariate_normal(np.zeros(2), kappa_true ** 2 * cov + s ** 2 * np.eye(2))
+        memory.add(d, cov, s)
+        if i == 1:
+            assert 1.0 < memory.kappa() < 12.0  # two fixes: on the way
+    if kappa_true == 1.0:
+        assert memory.kappa() < 2.5
+    else:
+        assert 7.0 < memory.kappa() < 14.0
+    memory.add(np.array([np.nan, 0.0]), cov, s)  # a degenerate fit adds nothing
+    assert len(memory.obs) == 40
+    memory.reset()
+    assert memory.kappa() == 6.1
+
+
+def test_a_flight_over_its_own_date_learns_to_trust_its_images_over_a_noisy_log():
+    """1200 m up, the log's attitude noisy by 0.5 deg (10 m on the ground), 50 matches with
+    independent 2 px errors (the image's own tilt good to ~0.25 deg): with learn_inflation the
+    flight's fixes find kappa about 1 and the camera lands closer than with the calibrated 6.1;
+    the memory learns only from ok fixes and forgets at a new flight."""
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from mapdb.query.conf import QueryConf
+    from mapdb.types import Frame
+
+    rng = np.random.default_rng(11)
+    k = Intrinsics.centred(640, 480, 554.0)
+    shots = []
+    for i in range(30):
+        roll, pitch = rng.uniform(-4, 4, 2)
+        img, world, _, c = scene(rng, rng.uniform(0, 360), roll, pitch, 1200.0, k, n=50,
+                                 noise=2.0)
+        logged = (roll + rng.normal(0, 0.5), pitch + rng.normal(0, 0.5))
+        shots.append((img, world, c, Frame(f"f{i}.jpg", Path(f"f{i}.jpg"), roll_deg=logged[0],
+                                           pitch_deg=logged[1], attitude_sigma_deg=0.5)))
+    errs = {}
+    for learn in (False, True):
+        solver = pose.CameraSolver(SimpleNamespace(levels=[5.0], tile_px=512, crs=CRS), None,
+                                   QueryConf.from_dict({"learn_inflation": learn}))
+        e = []
+        for i, (img, world, c, frame) in enumerate(shots):
+            solver.correspondences = lambda cand, img=img, world=world: (img, world)
+            cp, why = solver.solve(SimpleNamespace(frame=frame, k=k, size=(640, 480)), None)
+            assert cp is not None, why
+            solver.observe(frame.name, ok=(i != 3))  # frame 3 was refused: not learned from
+            gx, gy = pose.LocalFrame.at(CRS, X0, Y0).to_grid(c[:2])
+            e.append(math.hypot(cp.x - gx, cp.y - gy))
+        errs[learn] = np.array(e)[6:]  # once a few fixes have spoken
+        if learn:
+            assert len(solver.kappa.obs) == 29 and solver.kappa.kappa() < 2.0
+            solver.new_flight()
+            assert solver.kappa.kappa() == pytest.approx(6.1)
+        else:
+            assert solver.kappa.obs == []
+    assert np.median(errs[True]) < 0.75 * np.median(errs[False]), errs

@@ -83,8 +83,12 @@ class QueryConf(Conf):
         "a fixed wing: better on co-registered maps, worse on cross-date ones; DESIGN)", min=0,
         min_open=True, max=90)
     pose_inflation: float = option(6.1, "reprojection residuals are worth this much less than "
-                                   "independent ones (correlated matching errors); calibrated",
+                                   "independent ones (correlated matching errors); calibrated, and "
+                                   "where each flight's estimate starts (learn_inflation)",
                                    min=1)
+    learn_inflation: bool = option(True, "with a logged attitude, the flight's fixes re-estimate "
+                                   "pose_inflation from how far their images' own tilts stray "
+                                   "from the log's (the map pair's misregistration; DESIGN)")
     pose_floor_m: float = option(1.7, "1-sigma, metres, added east and north to every fix's "
                                  "covariance: where the map itself is off (a displacement the "
                                  "matches cannot show); calibrated", min=0, max=1000)

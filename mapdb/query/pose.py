@@ -475,6 +475,67 @@ def solve_regimes(img: np.ndarray, world: np.ndarray, k: Intrinsics, frame: Loca
     return _pose_of(mean, cov, obj, img, k, frame, method + "+tilt regimes"), log_z
 
 
+KAPPA_PRIOR_LOG_SD = 1.0  # the calibrated kappa is believed within a factor e before any fix
+KAPPA_GRID = np.exp(np.linspace(0.0, math.log(30.0), 69))  # kappa 1..30, 5 % steps
+
+
+@dataclass
+class KappaMemory:
+    """How much less than independent a flight's reprojection residuals are worth (kappa, the
+    pose's inflation), learned from the flight's own fixes where the log gives the attitude.
+
+    kappa stands for the map pair's misregistration, which the residuals cannot show: dates
+    that disagree smoothly over a footprint bias the image's own tilt by degrees (kappa 4-11
+    across the benchmark's dates) while a map of the flight's own date does not (kappa about 1).
+    Each `ok` fix with a logged attitude adds the tilt its matches alone give (no prior, kappa 1)
+    against the log's: d ~ N(0, kappa^2 C + sigma_log^2 I), with C the image-only tilt's
+    covariance. The estimate is the MAP kappa on a grid under a log-normal prior about the
+    calibrated `kappa0` (1-sigma a factor e), so a few fixes move it little and a flight
+    without a logged attitude keeps kappa0."""
+
+    kappa0: float
+    obs: list = None  # type: ignore[assignment]  # (d (2,), C (2, 2), sigma_log)
+
+    def __post_init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.obs = []
+
+    def add(self, d: np.ndarray, cov: np.ndarray, sigma_log: float) -> None:
+        if np.all(np.isfinite(d)) and np.all(np.isfinite(cov)):
+            self.obs.append((np.asarray(d, np.float64), np.asarray(cov, np.float64),
+                             float(sigma_log)))
+
+    def kappa(self) -> float:
+        if not self.obs:
+            return float(self.kappa0)
+        k2 = KAPPA_GRID ** 2
+        logp = -0.5 * ((np.log(KAPPA_GRID) - math.log(self.kappa0)) / KAPPA_PRIOR_LOG_SD) ** 2
+        for d, cov, s in self.obs:
+            cs = k2[:, None, None] * cov[None] + (s * s) * np.eye(2)[None]  # (K, 2, 2)
+            sign, logdet = np.linalg.slogdet(cs)
+            maha = np.einsum("i,kij,j->k", d, np.linalg.inv(cs), d)
+            logp = logp - 0.5 * (maha + logdet)
+        return float(KAPPA_GRID[int(np.argmax(logp))])
+
+
+def image_tilt(img: np.ndarray, world: np.ndarray, k: Intrinsics, frame: LocalFrame,
+               method: str = "pnp") -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """The tilt (roll, pitch; degrees) the matches alone give, without any attitude prior and
+    with independent residuals, and its (2, 2) covariance; None when the pose does not solve."""
+    img = np.asarray(img, np.float64)
+    world = np.asarray(world, np.float64)
+    if len(img) < MIN_POINTS:
+        return None
+    obj = np.column_stack([frame.to_local(world[:, :2]), world[:, 2]])
+    sol = solve_pnp(obj, img, k) if method == "pnp" else solve_homography(obj, img, k)
+    if sol is None:
+        return None
+    fit = _map_fit(obj, img, k, sol, None, 1.0)
+    return fit.p[1:3], fit.cov[1:3, 1:3]
+
+
 def disputed_scale_cov(height: float, logged: Optional[float], camera_xy,
                        centroid_xy) -> np.ndarray:
     """Covariance (m^2, 2 x 2) of what a height the log disputes says about the position.
@@ -503,18 +564,23 @@ class CameraSolver:
         self.levels = list(pack.levels)
         self.tile_px = int(pack.tile_px)
         self.tilt = TiltMemory(tuple(conf.free_tilt_sigmas_deg))
+        self.kappa = KappaMemory(conf.pose_inflation)
         self._pending: Optional[tuple[str, np.ndarray]] = None  # (frame, log-evidence)
+        self._pending_tilt: Optional[tuple] = None  # (frame, d, C, sigma_log)
 
     def new_flight(self) -> None:
         self.tilt.reset()
-        self._pending = None
+        self.kappa.reset()
+        self._pending = self._pending_tilt = None
 
     def observe(self, name: str, ok: bool) -> None:
-        """A frame's outcome: the tilt regimes learn from its pose only when it is an `ok` fix
-        (a refused or inconsistent one may be a false match)."""
+        """A frame's outcome: the tilt regimes and the flight's kappa learn from its pose only
+        when it is an `ok` fix (a refused or inconsistent one may be a false match)."""
         if self._pending is not None and self._pending[0] == name and ok:
             self.tilt.learn(self._pending[1])
-        self._pending = None
+        if self._pending_tilt is not None and self._pending_tilt[0] == name and ok:
+            self.kappa.add(*self._pending_tilt[1:])
+        self._pending = self._pending_tilt = None
 
     def correspondences(self, cand) -> tuple[np.ndarray, np.ndarray]:
         """The candidate's inliers as decoded-image pixels (N, 2; OpenCV convention) and map
@@ -548,11 +614,17 @@ class CameraSolver:
             cp = solve_unknown_focal(img, world, shot.size, lf)
             return (cp, "") if cp is not None else (
                 None, "focal length unknown and not told by this near-nadir view")
-        self._pending = None
+        self._pending = self._pending_tilt = None
         if frame.roll_deg is not None and frame.pitch_deg is not None:
             sigma = frame.attitude_sigma_deg or c.attitude_sigma_deg  # the log's own, if it says
             prior = AttitudePrior(frame.roll_deg, frame.pitch_deg, sigma)
-            cp = solve(img, world, k, lf, c.pose_method, prior, c.pose_inflation)
+            kappa = self.kappa.kappa() if c.learn_inflation else c.pose_inflation
+            cp = solve(img, world, k, lf, c.pose_method, prior, kappa)
+            learn = cp is not None and c.learn_inflation and c.pose_method == "pnp"
+            seen = image_tilt(img, world, k, lf) if learn else None
+            if seen is not None:
+                d = seen[0] - np.array([frame.roll_deg, frame.pitch_deg])
+                self._pending_tilt = (frame.name, d, seen[1], sigma)
         elif c.pose_method == "homography":
             cp = solve(img, world, k, lf, c.pose_method)
         else:
