@@ -169,7 +169,8 @@ def default_benchmarks(data: Path, frames: Optional[int] = None) -> list[Benchma
         Benchmark("naip-northdakota",
                   "pack: NAIP 2009-08-18, 5 m/px; flights rendered from 2012-07-31 and "
                   "2014-07-20, 1000-1400 m AGL nadir, 1000-1800 m tilted up to 5 deg (attitude "
-                  "logged with 0.5 deg noise, or withheld), and a long flight",
+                  "logged with 0.5 deg noise, or withheld), a long flight, and a control: the "
+                  "tilted flight rendered from the pack's own 2009 image",
                   (nd["20090818"],), {},
                   (FlightSpec("2012", nd["20120731"], _naip_flight(n, 12)),
                    FlightSpec("2014", nd["20140720"], _naip_flight(n, 14)),
@@ -178,7 +179,8 @@ def default_benchmarks(data: Path, frames: Optional[int] = None) -> list[Benchma
                               attitude=False),
                    FlightSpec(f"long {long_n}", nd["20140720"],
                               {**_naip_flight(long_n, 35), "length_m": 120.0 * (long_n - 1)},
-                              methods=tm))),
+                              methods=tm),
+                   FlightSpec("tilt5 +att (2009)", nd["20090818"], naip_tilt, methods=tm))),
         Benchmark("relief",
                   "pack: LEVIR test_1 A built with a synthetic hilly DEM (60 m of relief); "
                   "flight: test_1 B rendered over the same DEM (ray-terrain intersection), "
@@ -193,9 +195,14 @@ def default_benchmarks(data: Path, frames: Optional[int] = None) -> list[Benchma
                   (FlightSpec("DJI", bri / "images", None, frames),)),
         Benchmark("same-date",
                   "control: the levir-austin pack and poses, frames rendered from the A images "
-                  "the pack was built from (no date gap)",
+                  "the pack was built from (no date gap): nadir, and the tilted flights with "
+                  "their attitude logged (0.5 deg noise)",
                   a, {}, tuple(FlightSpec(f"test_{i + 1} (A)", a[i], _levir_flight(a[i], n, i + 1))
-                               for i in range(4))),
+                               for i in range(4)) + (
+                      FlightSpec("tilt10 +att (A)", a[0], _tilted(_levir_flight(a[0], n, 31), 10.0,
+                                                                  alt_m=(120.0, 160.0)), methods=tm),
+                      FlightSpec("wobble2 +att (A)", a[1], _tilted(_levir_flight(a[1], n, 32), 2.0),
+                                 methods=tm))),
     ]
 
 
