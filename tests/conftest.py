@@ -90,6 +90,17 @@ def restore_mapdb_logger():
     lg.handlers[:], lg.level = handlers, level
 
 
+@pytest.fixture
+def one_torch_thread():
+    """Tiny tensors: one torch thread (OpenMP's spinning on a busy 2-core machine costs 10x)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def load_tool(name: str):
     """tools/NAME.py imported as a module (tools are scripts, not a package); returns it and
     registers it in sys.modules (its dataclasses look their module up while it executes)."""

@@ -18,14 +18,7 @@ from mapdb.train import pairs
 
 S = load_tool("probe_salad")
 salad_model = S
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_sinkhorn_meets_both_marginals():

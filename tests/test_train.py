@@ -15,6 +15,8 @@ from mapdb.cli import main
 from mapdb.models import sascm as sascm_model
 from mapdb.train import fine, pairs, sascm
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 
 def _maps(rng, c=16, ha=5, hb=7, shift=(1, 2), noise=0.05):
     """A frame map that is a noisy crop of a tile map (positive) and an unrelated tile."""
@@ -118,15 +120,6 @@ def test_tile_px_inverts_the_renderer(make_geotiff):
         # the rendered tile pixel is the raster's pixel under that ground point
         rc = int((5000000.0 - gy) / 0.5), int((gx - 500000.0) / 0.5)
         assert np.abs(img[int(row), int(col)] - rows[:, rc[0], rc[1]]).max() < 40
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny tensors: one thread (OpenMP's spinning on a busy 2-core machine costs 10x)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _synthetic_dataset(n: int, seed: int) -> pairs.Dataset:
@@ -267,3 +260,18 @@ def test_shipped_head_loads_checked_and_is_not_the_default(tmp_path, monkeypatch
     monkeypatch.setenv("MAPDB_WEIGHTS", str(tmp_path))
     with pytest.raises(WeightsError, match="sha256"):
         sascm_model.load()
+
+
+def test_the_shared_loop_records_epochs_skips_empty_steps_and_keeps_its_budget():
+    from mapdb.train.loop import Batches, optimise
+
+    seen = []
+    last = optimise(lambda i: None if i == 2 else float(i), lambda i, ls: seen.append((i, ls)),
+                    steps=5, epoch_steps=2)
+    assert last == 5 and seen == [(2, [1.0]), (4, [3.0, 4.0]), (5, [5.0])]
+    seen.clear()
+    assert optimise(lambda i: 0.0, lambda i, ls: seen.append(i), steps=100, epoch_steps=50,
+                    minutes=1e-9) == 1 and seen == [1]  # out of time: recorded, then stopped
+    b = Batches(10, 3, np.random.default_rng(0))
+    first = np.concatenate([b.next() for _ in range(3)])
+    assert len(set(first.tolist())) == 9 and len(b.next()) == 3  # no repeats within a pass

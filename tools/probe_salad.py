@@ -42,6 +42,7 @@ from torch import nn
 from mapdb.errors import InputError
 from mapdb.models.pooling import gem
 from mapdb.train import pairs as pairs_mod
+from mapdb.train.loop import Batches, emit, optimise
 
 logger = logging.getLogger("probe_salad")
 
@@ -404,31 +405,21 @@ def train(model, rs: RetrievalSet, val: Optional[RetrievalSet], conf: SaladTrain
         if e["holdout"]["R@1"] > best[0]:
             best = (e["holdout"]["R@1"], {k: v.clone() for k, v in model.state_dict().items()},
                     step)
-        entries.append(e)
-        logger.info("step %d: %s", step, e)
-        if log:
-            log(e)
+        emit(entries, e, log)
 
     record(0, [])
     model.train()
-    order, at, losses = rng.permutation(len(fit.frames)), 0, []
-    for step in range(1, conf.steps + 1):
-        if at + conf.batch > len(order):
-            order, at = rng.permutation(len(fit.frames)), 0
-        idx = order[at:at + conf.batch]
-        at += conf.batch
-        fd, td, target, mask = _step_batch(fit, idx, conf.extra_tiles, rng)
+    batches = Batches(len(fit.frames), conf.batch, rng)
+
+    def one(step: int) -> float:
+        fd, td, target, mask = _step_batch(fit, batches.next(), conf.extra_tiles, rng)
         loss = info_nce(model(fd), model(td), target, mask, conf.temperature)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss.detach()))
-        out_of_time = conf.minutes is not None and time.perf_counter() - t0 > 60 * conf.minutes
-        if step % conf.epoch_steps == 0 or step == conf.steps or out_of_time:
-            record(step, losses)
-            losses = []
-        if out_of_time:
-            break
+        return float(loss.detach())
+
+    optimise(one, record, conf.steps, conf.epoch_steps, conf.minutes, t0)
     model.load_state_dict(best[1])
     model.eval()
     return entries, {"best_step": best[2], "holdout_R@1": best[0], "conf": asdict(conf)}

@@ -244,6 +244,18 @@ def covariance(obj: np.ndarray, img: np.ndarray, k: Intrinsics, rvec, tvec) -> n
     return cov[3:, 3:]
 
 
+def _prepare(img, world, k: Intrinsics, frame: LocalFrame, method: str):
+    """(pixels, local points, initial (rvec, tvec)) of a pose problem, None when it has too few
+    points or does not solve."""
+    img = np.asarray(img, np.float64)
+    world = np.asarray(world, np.float64)
+    if len(img) < MIN_POINTS:
+        return None
+    obj = np.column_stack([frame.to_local(world[:, :2]), world[:, 2]])
+    sol = solve_pnp(obj, img, k) if method == "pnp" else solve_homography(obj, img, k)
+    return None if sol is None else (img, obj, sol)
+
+
 def solve(img: np.ndarray, world: np.ndarray, k: Intrinsics, frame: LocalFrame,
           method: str = "pnp", prior: Optional[AttitudePrior] = None,
           inflation: float = 1.0) -> Optional[CameraPose]:
@@ -257,14 +269,10 @@ def solve(img: np.ndarray, world: np.ndarray, k: Intrinsics, frame: LocalFrame,
     height x tan(error). `inflation` > 1 says the residuals are correlated (fewer independent
     points than there are), widening the covariance alike.
     """
-    img = np.asarray(img, np.float64)
-    world = np.asarray(world, np.float64)
-    if len(img) < MIN_POINTS:
+    got = _prepare(img, world, k, frame, method)
+    if got is None:
         return None
-    obj = np.column_stack([frame.to_local(world[:, :2]), world[:, 2]])
-    sol = solve_pnp(obj, img, k) if method == "pnp" else solve_homography(obj, img, k)
-    if sol is None:
-        return None
+    img, obj, sol = got
     if method == "homography":  # the decomposition as it is: the baseline it is measured as
         return _pose(obj, img, k, sol, frame, method, False)
     return _map_pose(obj, img, k, sol, frame, method, prior, inflation)
@@ -460,14 +468,10 @@ def solve_regimes(img: np.ndarray, world: np.ndarray, k: Intrinsics, frame: Loca
     """The pose of a frame without a logged attitude: one MAP pose per tilt regime of
     `memory`, combined under the flight's belief; also the frame's log-evidence per regime
     (for `memory.learn` once the fix is accepted). (None, []) when the pose does not solve."""
-    img = np.asarray(img, np.float64)
-    world = np.asarray(world, np.float64)
-    if len(img) < MIN_POINTS:
+    got = _prepare(img, world, k, frame, method)
+    if got is None:
         return None, np.zeros(0)
-    obj = np.column_stack([frame.to_local(world[:, :2]), world[:, 2]])
-    sol = solve_pnp(obj, img, k) if method == "pnp" else solve_homography(obj, img, k)
-    if sol is None:
-        return None, np.zeros(0)
+    img, obj, sol = got
     fits = [_map_fit(obj, img, k, sol, AttitudePrior(0.0, 0.0, s), inflation)
             for s in memory.sigmas]
     log_z = np.array([log_evidence(f, s) for f, s in zip(fits, memory.sigmas)])
@@ -524,14 +528,10 @@ def image_tilt(img: np.ndarray, world: np.ndarray, k: Intrinsics, frame: LocalFr
                method: str = "pnp") -> Optional[tuple[np.ndarray, np.ndarray]]:
     """The tilt (roll, pitch; degrees) the matches alone give, without any attitude prior and
     with independent residuals, and its (2, 2) covariance; None when the pose does not solve."""
-    img = np.asarray(img, np.float64)
-    world = np.asarray(world, np.float64)
-    if len(img) < MIN_POINTS:
+    got = _prepare(img, world, k, frame, method)
+    if got is None:
         return None
-    obj = np.column_stack([frame.to_local(world[:, :2]), world[:, 2]])
-    sol = solve_pnp(obj, img, k) if method == "pnp" else solve_homography(obj, img, k)
-    if sol is None:
-        return None
+    img, obj, sol = got
     fit = _map_fit(obj, img, k, sol, None, 1.0)
     return fit.p[1:3], fit.cov[1:3, 1:3]
 

@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from mapdb.train import pairs as pairs_mod
+from mapdb.train.loop import emit, optimise
 
 logger = logging.getLogger(__name__)
 
@@ -223,28 +224,22 @@ def train(model, train_pairs: list, val_pairs: list, conf: FineTrainConf,
         e = {"step": step, "seconds": round(time.perf_counter() - t0, 1),
              "train_loss": float(np.mean(losses)) if losses else None,
              "val": evaluate(model, val_pairs) if val_pairs else None}
-        entries.append(e)
-        logger.info("step %d: %s", step, e)
-        if log:
-            log(e)
+        emit(entries, e, log)
 
     record(0, [])
     order = rng.permutation(len(train_pairs))
-    losses: list = []
-    for step in range(1, conf.steps + 1):
+
+    def one(step: int) -> Optional[float]:
         im0, im1, h = train_pairs[order[(step - 1) % len(order)]]
         r = pair_loss(model, im0, im1, h, rng=rng)
-        if r["n"]:
-            opt.zero_grad()
-            r["loss"].backward()
-            opt.step()
-            losses.append(float(r["loss"].detach()))
-        out_of_time = conf.minutes is not None and time.perf_counter() - t0 > 60 * conf.minutes
-        if step % conf.epoch_steps == 0 or step == conf.steps or out_of_time:
-            record(step, losses)
-            losses = []
-        if out_of_time:
-            break
+        if not r["n"]:
+            return None
+        opt.zero_grad()
+        r["loss"].backward()
+        opt.step()
+        return float(r["loss"].detach())
+
+    optimise(one, record, conf.steps, conf.epoch_steps, conf.minutes, t0)
     for p in model.parameters():
         p.requires_grad_(False)
     return entries

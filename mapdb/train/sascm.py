@@ -21,6 +21,7 @@ import torch
 
 from mapdb import coarse
 from mapdb.train.pairs import Dataset
+from mapdb.train.loop import Batches, emit, optimise
 
 logger = logging.getLogger(__name__)
 
@@ -160,32 +161,20 @@ def train(head: torch.nn.Module, train_ds: Dataset, val_ds: Optional[Dataset], c
             head.eval()
             e["val"] = evaluate(val_ds, head, conf.val_pairs, conf.seed)
             head.train()
-        entries.append(e)
-        logger.info("step %d: %s", step, e)
-        if log:
-            log(e)
+        emit(entries, e, log)
 
     record(0, [])
     head.train()
-    order, pos_in_order, losses = rng.permutation(len(train_ds)), 0, []
-    step = 0
-    for step in range(1, conf.steps + 1):
-        if pos_in_order + conf.batch > len(order):
-            order, pos_in_order = rng.permutation(len(train_ds)), 0
-        idx = order[pos_in_order:pos_in_order + conf.batch]
-        pos_in_order += conf.batch
-        fa, fb, y = _batch(train_ds, idx)
+    batches = Batches(len(train_ds), conf.batch, rng)
+
+    def one(step: int) -> float:
+        fa, fb, y = _batch(train_ds, batches.next())
         loss = weak_loss(filtered(head, fa, fb), y)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss.detach()))
-        out_of_time = conf.minutes is not None and time.perf_counter() - t0 > 60 * conf.minutes
-        if step % conf.epoch_steps == 0 or step == conf.steps or out_of_time:
-            record(step, losses)
-            losses = []
-        if out_of_time:
-            logger.info("time budget of %.1f min reached at step %d", conf.minutes, step)
-            break
+        return float(loss.detach())
+
+    optimise(one, record, conf.steps, conf.epoch_steps, conf.minutes, t0)
     head.eval()
     return entries
