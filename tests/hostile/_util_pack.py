@@ -170,8 +170,16 @@ def ok_by_image(rows: list[dict]) -> dict:
     return {r["image"]: r for r in rows if r["status"] == "ok"}
 
 
-def same_fix(a: dict, b: dict, keys=("lat", "lon", "tile", "inliers")) -> bool:
-    return all(a[k] == b[k] for k in keys)
+def same_fix(a: dict, b: dict, keys=("tile", "inliers"), tol_m: float = 0.5) -> bool:
+    """The same verified match (tile, inliers) at the same place: within `tol_m`, since a
+    flight's earlier fixes tune how its pose weighs a logged attitude (a damaged tile that
+    removed one of them moves the next poses by centimetres)."""
+    if not all(a[k] == b[k] for k in keys):
+        return False
+    from pyproj import Geod
+
+    d = Geod(ellps="WGS84").inv(float(a["lon"]), float(a["lat"]), float(b["lon"]), float(b["lat"]))
+    return d[2] < tol_m
 
 
 def tiles_used(rows: list[dict]) -> list[int]:
