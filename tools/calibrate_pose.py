@@ -194,7 +194,10 @@ def main(argv=None) -> dict:
     print(f"kappa = {kappa:.2f} (median-based {kappa_median:.2f}) from {len(d2)} poses",
           file=sys.stderr)
     # 2. the floor, from the position ellipses with kappa, with and without a logged attitude
-    conf = {"pose_inflation": max(1.0, round(kappa, 1)), "pose_floor_m": 0.0}
+    # kappa fixed as fitted (the query's learn_inflation would re-estimate it per flight from
+    # the logged attitude: the floor is fitted for the calibrated kappa it starts from)
+    conf = {"pose_inflation": max(1.0, round(kappa, 1)), "pose_floor_m": 0.0,
+            "learn_inflation": False}
     report = {"kappa": kappa, "kappa_median": kappa_median,
               "pose_inflation": conf["pose_inflation"], "n_poses": len(d2)}
     groups = {}
