@@ -519,7 +519,7 @@ def main(argv=None) -> int:
         steps = [r["best"]["best_step"] for r in picked[name]]
         lines.append(_row(f"{name} (picked steps {steps})", picked[name], places))
     lines += ["", "## Diagnostic, not used for any choice: every logged step", "",
-              "| descriptor | step | holdout R@1 | " + head.split("| ", 2)[2], sep + "---|"]
+              "| descriptor | step | holdout R@1 | " + head.split("| ", 2)[2], sep + "---|---|"]
     for name in chosen:
         for step, es in sorted(curves[name].items()):
             hold = float(np.mean([e["holdout"]["R@1"] for e in es]))
