@@ -335,9 +335,10 @@ class _Fit:
 
 
 def _map_fit(obj, img, k: Intrinsics, sol, prior: Optional[AttitudePrior],
-             inflation: float) -> _Fit:
+             inflation: float, iters: int = 30) -> _Fit:
     """Levenberg-Marquardt on (yaw, roll, pitch, centre): Huber-weighted reprojection residuals
-    over sigma x inflation, plus the prior's tilt residuals; covariance from the same system."""
+    over sigma x inflation, plus the prior's tilt residuals; covariance from the same system.
+    `iters` 0: no iteration, the covariance at `sol` itself."""
     r, _ = cv2.Rodrigues(sol[0])
     yaw, roll, pitch = camera.attitude(r.T)
     p = np.array([yaw, roll, pitch, *_center(r, sol[1])])
@@ -357,7 +358,8 @@ def _map_fit(obj, img, k: Intrinsics, sol, prior: Optional[AttitudePrior],
         [1, 1, 1, 1, 1, max(1.0, abs(p[5]))])
     lam = 1e-3
     cost = float(residuals(p) @ residuals(p))
-    for _ in range(30):
+    jac = None
+    for _ in range(iters):
         e0 = residuals(p)
         jac = np.column_stack([(residuals(p + d) - residuals(p - d)) / (2 * d[i])
                                for i, d in enumerate(np.diag(steps))])
@@ -371,6 +373,9 @@ def _map_fit(obj, img, k: Intrinsics, sol, prior: Optional[AttitudePrior],
                 break
         else:
             lam *= 10.0
+    if jac is None:
+        jac = np.column_stack([(residuals(p + d) - residuals(p - d)) / (2 * d[i])
+                               for i, d in enumerate(np.diag(steps))])
     try:
         cov = np.linalg.inv(jac.T @ jac)
     except np.linalg.LinAlgError:
@@ -524,16 +529,19 @@ class KappaMemory:
         return float(KAPPA_GRID[int(np.argmax(logp))])
 
 
-def image_tilt(img: np.ndarray, world: np.ndarray, k: Intrinsics, frame: LocalFrame,
-               method: str = "pnp") -> Optional[tuple[np.ndarray, np.ndarray]]:
-    """The tilt (roll, pitch; degrees) the matches alone give, without any attitude prior and
-    with independent residuals, and its (2, 2) covariance; None when the pose does not solve."""
-    got = _prepare(img, world, k, frame, method)
+def solve_with_image_tilt(img: np.ndarray, world: np.ndarray, k: Intrinsics, frame: LocalFrame,
+                          prior: AttitudePrior, inflation: float
+                          ) -> tuple[Optional[CameraPose], Optional[tuple[np.ndarray, np.ndarray]]]:
+    """`solve` (pnp) with `prior`, and what `KappaMemory` learns from: the tilt (roll, pitch;
+    degrees) the matches alone give (the PnP solution: no prior, independent residuals) and its
+    (2, 2) covariance there. (None, None) when the pose does not solve."""
+    got = _prepare(img, world, k, frame, "pnp")
     if got is None:
-        return None
+        return None, None
     img, obj, sol = got
-    fit = _map_fit(obj, img, k, sol, None, 1.0)
-    return fit.p[1:3], fit.cov[1:3, 1:3]
+    own = _map_fit(obj, img, k, sol, None, 1.0, iters=0)
+    return _map_pose(obj, img, k, sol, frame, "pnp", prior, inflation), \
+        (own.p[1:3], own.cov[1:3, 1:3])
 
 
 def disputed_scale_cov(height: float, logged: Optional[float], camera_xy,
@@ -618,10 +626,10 @@ class CameraSolver:
         if frame.roll_deg is not None and frame.pitch_deg is not None:
             sigma = frame.attitude_sigma_deg or c.attitude_sigma_deg  # the log's own, if it says
             prior = AttitudePrior(frame.roll_deg, frame.pitch_deg, sigma)
-            kappa = self.kappa.kappa() if c.learn_inflation else c.pose_inflation
-            cp = solve(img, world, k, lf, c.pose_method, prior, kappa)
-            learn = cp is not None and c.learn_inflation and c.pose_method == "pnp"
-            seen = image_tilt(img, world, k, lf) if learn else None
+            if c.learn_inflation and c.pose_method == "pnp":
+                cp, seen = solve_with_image_tilt(img, world, k, lf, prior, self.kappa.kappa())
+            else:
+                cp, seen = solve(img, world, k, lf, c.pose_method, prior, c.pose_inflation), None
             if seen is not None:
                 d = seen[0] - np.array([frame.roll_deg, frame.pitch_deg])
                 self._pending_tilt = (frame.name, d, seen[1], sigma)
