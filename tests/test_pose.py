@@ -266,7 +266,7 @@ def test_the_flights_kappa_comes_from_its_tilts_against_the_log(kappa_true):
     else:
         assert 7.0 < memory.kappa() < 14.0
     memory.add(np.array([np.nan, 0.0]), cov, s)  # a degenerate fit adds nothing
-    assert len(memory.obs) == 40
+    assert memory.n == 40
     memory.reset()
     assert memory.kappa() == 6.1
 
@@ -306,9 +306,9 @@ def test_a_flight_over_its_own_date_learns_to_trust_its_images_over_a_noisy_log(
             e.append(math.hypot(cp.x - gx, cp.y - gy))
         errs[learn] = np.array(e)[6:]  # once a few fixes have spoken
         if learn:
-            assert len(solver.kappa.obs) == 29 and solver.kappa.kappa() < 2.0
+            assert solver.kappa.n == 29 and solver.kappa.kappa() < 2.0
             solver.new_flight()
             assert solver.kappa.kappa() == pytest.approx(6.1)
         else:
-            assert solver.kappa.obs == []
+            assert solver.kappa.n == 0
     assert np.median(errs[True]) < 0.75 * np.median(errs[False]), errs

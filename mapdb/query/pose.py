@@ -503,29 +503,33 @@ class KappaMemory:
     without a logged attitude keeps kappa0."""
 
     kappa0: float
-    obs: list = None  # type: ignore[assignment]  # (d (2,), C (2, 2), sigma_log)
+    n: int = 0  # fixes learned from
+    loglik: np.ndarray = None  # type: ignore[assignment]  # summed over them, on KAPPA_GRID
 
     def __post_init__(self) -> None:
         self.reset()
 
     def reset(self) -> None:
-        self.obs = []
+        self.n = 0
+        self.loglik = np.zeros(len(KAPPA_GRID))
 
     def add(self, d: np.ndarray, cov: np.ndarray, sigma_log: float) -> None:
-        if np.all(np.isfinite(d)) and np.all(np.isfinite(cov)):
-            self.obs.append((np.asarray(d, np.float64), np.asarray(cov, np.float64),
-                             float(sigma_log)))
+        """One fix's image-only tilt minus the log's (`d`, degrees), that tilt's covariance and
+        the log's 1-sigma; a non-finite one is ignored. O(grid): flights of any length."""
+        d, cov = np.asarray(d, np.float64), np.asarray(cov, np.float64)
+        if not (np.all(np.isfinite(d)) and np.all(np.isfinite(cov))):
+            return
+        cs = (KAPPA_GRID ** 2)[:, None, None] * cov[None] + sigma_log ** 2 * np.eye(2)[None]
+        _, logdet = np.linalg.slogdet(cs)
+        maha = np.einsum("i,kij,j->k", d, np.linalg.inv(cs), d)
+        self.loglik = self.loglik - 0.5 * (maha + logdet)
+        self.n += 1
 
     def kappa(self) -> float:
-        if not self.obs:
+        if not self.n:
             return float(self.kappa0)
-        k2 = KAPPA_GRID ** 2
-        logp = -0.5 * ((np.log(KAPPA_GRID) - math.log(self.kappa0)) / KAPPA_PRIOR_LOG_SD) ** 2
-        for d, cov, s in self.obs:
-            cs = k2[:, None, None] * cov[None] + (s * s) * np.eye(2)[None]  # (K, 2, 2)
-            sign, logdet = np.linalg.slogdet(cs)
-            maha = np.einsum("i,kij,j->k", d, np.linalg.inv(cs), d)
-            logp = logp - 0.5 * (maha + logdet)
+        logp = self.loglik - 0.5 * ((np.log(KAPPA_GRID) - math.log(self.kappa0))
+                                    / KAPPA_PRIOR_LOG_SD) ** 2
         return float(KAPPA_GRID[int(np.argmax(logp))])
 
 
