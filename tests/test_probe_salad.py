@@ -17,7 +17,6 @@ from mapdb.models.xfeat import XFeatBackbone
 from mapdb.train import pairs
 
 S = load_tool("probe_salad")
-salad_model = S
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
@@ -26,7 +25,7 @@ def test_sinkhorn_meets_both_marginals():
     scores = torch.randn(2, 5, 9, generator=g) * 3
     log_a = torch.log_softmax(torch.randn(2, 5, generator=g), dim=1)
     log_b = torch.log_softmax(torch.randn(2, 9, generator=g), dim=1)
-    plan = salad_model.sinkhorn_log(scores, log_a, log_b, iters=200).exp()
+    plan = S.sinkhorn_log(scores, log_a, log_b, iters=200).exp()
     assert torch.allclose(plan.sum(2), log_a.exp(), atol=1e-5)
     assert torch.allclose(plan.sum(1), log_b.exp(), atol=1e-5)
 
@@ -36,7 +35,7 @@ def test_assignment_gives_each_cell_at_most_its_mass_and_none_to_masked_cells():
     scores = torch.randn(1, 4, 30, generator=g)
     valid = torch.ones(1, 30, dtype=torch.bool)
     valid[0, :10] = False
-    p = salad_model.assignment(scores, torch.tensor(1.0), iters=100, valid=valid)
+    p = S.assignment(scores, torch.tensor(1.0), iters=100, valid=valid)
     assert p.shape == (1, 4, 30)
     assert float(p[0, :, :10].abs().max()) == 0.0
     cell_mass = p.sum(1)[0, 10:]
@@ -49,7 +48,7 @@ def test_a_fresh_aggregator_is_the_default_descriptor():
     exactly XFeat's global descriptor, so training starts from the default."""
     g = torch.Generator().manual_seed(2)
     cells = F.normalize(torch.randn(3, 64, 6, 7, generator=g), dim=1)
-    model = salad_model.Salad({"cluster_weight": 0.0}).eval()
+    model = S.Salad({"cluster_weight": 0.0}).eval()
     pool = XFeatBackbone.pool(SimpleNamespace(conf=XFeatBackbone.default_conf), cells)
     out = model(cells)
     assert out.shape == (3, model.out_dim)
@@ -71,7 +70,7 @@ def test_masked_cells_do_not_change_the_descriptor():
     valid[0, :, :2] = False
     other = cells.clone()
     other[..., :2] = F.normalize(torch.randn(1, 64, 6, 2, generator=g), dim=1)
-    model = salad_model.Salad().eval()
+    model = S.Salad().eval()
     with torch.no_grad():
         assert torch.allclose(model(cells, valid), model(other, valid), atol=1e-5)
         assert not torch.allclose(model(cells), model(other), atol=1e-3)
@@ -143,7 +142,7 @@ def test_recall_counts_a_hit_among_the_frames_own_map():
 def test_tiny_training_run_lowers_the_loss_and_keeps_the_best_checkpoint():
     rs = _synthetic_set(n_maps=4, seed=1)
     torch.manual_seed(0)
-    model = salad_model.Salad({"dim": 16, "token_dim": 32, "clusters": 4, "cluster_dim": 4,
+    model = S.Salad({"dim": 16, "token_dim": 32, "clusters": 4, "cluster_dim": 4,
                                "hidden": 16})
 
     def loss_now():

@@ -496,8 +496,8 @@ class KappaMemory:
     kappa stands for the map pair's misregistration, which the residuals cannot show: dates
     that disagree smoothly over a footprint bias the image's own tilt by degrees (kappa 4-11
     across the benchmark's dates) while a map of the flight's own date does not (kappa about 1).
-    Each `ok` fix with a logged attitude adds the tilt its matches alone give (no prior, kappa 1)
-    against the log's: d ~ N(0, kappa^2 C + sigma_log^2 I), with C the image-only tilt's
+    Each `ok` fix with a logged attitude adds the tilt its matches alone give (its PnP solution
+    before the prior, covariance C from independent residuals there) against the log's: d ~ N(0, kappa^2 C + sigma_log^2 I), with C the image-only tilt's
     covariance. The estimate is the MAP kappa on a grid under a log-normal prior about the
     calibrated `kappa0` (1-sigma a factor e), so a few fixes move it little and a flight
     without a logged attitude keeps kappa0."""
