@@ -456,6 +456,35 @@ def test_ctrl_c_keeps_every_fix_and_resume_finishes_the_flight(scene, tmp_path, 
     _check_localized(rows, truth, min_ok=N_FRAMES - 1)
 
 
+def test_resume_goes_on_with_what_the_flight_learned(scene, tmp_path):
+    """The flight's kappa (learned from its fixes against the logged attitude) is in no fixes.csv
+    column: <fixes>.learned.jsonl carries it across --resume, so the resumed query writes what
+    an uninterrupted one does."""
+    from mapdb.query.output import learned_path
+
+    pack, flight, truth = scene
+    whole = tmp_path / "whole.csv"
+    query(pack, flight, whole, threads=1, progress=False)
+    lines = learned_path(whole).read_text().splitlines()
+    assert len(lines) >= 3 and all("kappa" in json.loads(ln)["learned"] for ln in lines)
+    # killed after two frames: their rows, and the evidence written before them
+    cut = tmp_path / "cut.csv"
+    cut.write_text("".join(whole.read_text().splitlines(keepends=True)[:3]))
+    kept = {r["image"] for r in read_rows(cut)}
+    learned_path(cut).write_text("".join(ln + "\n" for ln in lines
+                                         if json.loads(ln)["image"] in kept))
+    query(pack, flight, cut, threads=1, progress=False, resume=True)
+
+    def strip(rows):
+        return [{k: v for k, v in r.items() if k != "ms_total"} for r in rows]
+
+    assert strip(read_rows(cut)) == strip(read_rows(whole))
+    assert learned_path(cut).read_text() == learned_path(whole).read_text()
+    # a fresh run starts the evidence over
+    query(pack, flight, cut, threads=1, progress=False, overwrite=True)
+    assert learned_path(cut).read_text() == learned_path(whole).read_text()
+
+
 def test_sigterm_mid_query_keeps_the_rows_written(scene, tmp_path):
     import os
     import signal

@@ -98,3 +98,24 @@ def test_fixes_schema_matches_the_writer(tmp_path):
                 obj[k] = int(obj[k])
         errors = list(validator.iter_errors(obj))
         assert not errors, (row["image"], [e.message for e in errors])
+
+
+def test_learned_log_round_trips_and_survives_a_kill(tmp_path):
+    from mapdb.query.output import LearnedLog, learned_path
+
+    fixes = tmp_path / "fixes.csv"
+    path = learned_path(fixes)
+    with LearnedLog(fixes) as log:
+        log.write("a.jpg", None)  # nothing learned: no line, no file
+        assert not path.exists()
+        log.write("a.jpg", {"kappa": [0.1, -0.2, 1e-3, 2e-5, 3e-3, 0.5]})
+        log.write("b.jpg", {"tilt": [0.0, -3.0]})
+    with open(path, "a") as f:
+        f.write('not json\n{"image": "c.jpg", "learned": {"tilt": [0')  # damaged, then torn
+    with LearnedLog(fixes, resume=True) as log:
+        assert log.get("a.jpg") == {"kappa": [0.1, -0.2, 1e-3, 2e-5, 3e-3, 0.5]}  # exact floats
+        assert log.get("b.jpg") == {"tilt": [0.0, -3.0]} and log.get("c.jpg") is None
+        log.write("c.jpg", {"tilt": [-1.0, 0.0]})
+    assert path.read_text().endswith('"c.jpg", "learned": {"tilt": [-1.0, 0.0]}}\n')
+    LearnedLog(fixes).close()  # a fresh run: the old flight's evidence is gone
+    assert not path.exists()

@@ -111,6 +111,7 @@ class Localizer:
         self.verifier = Verifier(self.pack, self.tiles, self.matcher, self.policy, c, self.head,
                                  self.retriever.stride)
         self.flight = Flight(c, self.pack.crs)
+        self.last_learned: Optional[dict] = None  # what the pose learned from the last frame
         logger.debug("query conf\n%s", pformat(c.to_dict()))
 
     @property
@@ -130,10 +131,15 @@ class Localizer:
         self.flight.reset()
         self.solver.new_flight()
 
-    def observe(self, frame: Frame, fix: Fix) -> None:
-        """Learn from a fix of this flight (made now, or read back when a query resumes)."""
+    def observe(self, frame: Frame, fix: Fix, learned: Optional[dict] = None) -> Optional[dict]:
+        """Learn from a fix of this flight (made now, or read back when a query resumes, with
+        what the pose learned from it then: `learned`). Returns what the pose learned from
+        it (JSON-able; None: nothing), which `localize` keeps as `last_learned`."""
         self.flight.observe(frame, fix)
-        self.solver.observe(frame.name, fix.status is Status.OK)
+        if learned is not None:
+            self.solver.relearn(learned)
+            return learned
+        return self.solver.observe(frame.name, fix.status is Status.OK)
 
     def _check_models(self, info: dict) -> None:
         want = self.pack.manifest["models"]["backbone"]
@@ -169,7 +175,7 @@ class Localizer:
             fix = Fix(frame.name, Status.ERROR, message=f"{type(exc).__name__}: {exc}")
         fix.ms = {k: round(v, 1) for k, v in timer.ms.items()}
         fix.ms_total = round(1000 * (time.perf_counter() - t0), 1)
-        self.observe(frame, fix)
+        self.last_learned = self.observe(frame, fix)
         return fix
 
     def _localize(self, frame: Frame, timer: Timer, pixels: Optional[np.ndarray] = None) -> Fix:
@@ -349,7 +355,7 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
     from mapdb import extract
     from mapdb import flight as flights
     from mapdb.outputs import check_not_inputs, check_outputs, write_error
-    from mapdb.query.output import TrackWriter, utc_times, write_tracks
+    from mapdb.query.output import LearnedLog, TrackWriter, utc_times, write_tracks
     from mapdb.query.track import time_order
 
     conf = QueryConf.coerce(conf)  # a bad setting fails here, before any work
@@ -371,18 +377,24 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
     run = 0
     try:
         with FixWriter(fixes_path, profile, resume=resume) as writer, \
-                TrackWriter(track, loc.pack.crs, resume=resume) as tracker:
+                TrackWriter(track, loc.pack.crs, resume=resume) as tracker, \
+                LearnedLog(fixes_path, resume=resume and bool(writer.done)) as learned:
             if writer.done:
                 logger.info("%s: resuming after %d frames", fixes_path, len(writer.done))
+                if not learned.seen and any(f.ok for f in writer.rows):
+                    logger.info("%s: not there; what the pose learned from the kept fixes "
+                                "(kappa, tilt regimes) restarts", learned.path)
             done = {f.image: f for f in writer.rows}
             try:
                 for frame in _progress(frames, progress):
                     if frame.name in done:
-                        loc.observe(frame, done[frame.name])
+                        fix = done[frame.name]
+                        loc.observe(frame, fix, learned.get(frame.name) if fix.ok else None)
                         continue
                     fix = loc.localize(frame)
                     if not fix.ok:
                         logger.info("%s: %s %s", frame.name, fix.status, fix.message)
+                    learned.write(frame.name, loc.last_learned)
                     writer.write(fix)
                     tracker.write(frame.name, loc.flight)
                     run += 1

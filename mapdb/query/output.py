@@ -142,6 +142,64 @@ def write_fixes(fixes: Iterable[Fix], path: Path, profile: bool = False) -> None
     tmp.replace(path)
 
 
+# -- what the flight learned ------------------------------------------------------------------
+def learned_path(fixes_path: Path) -> Path:
+    return Path(fixes_path).with_name(Path(fixes_path).name + ".learned.jsonl")
+
+
+class LearnedLog:
+    """Beside fixes.csv, `<fixes>.learned.jsonl`: per `ok` fix, what the pose learned from it
+    (the flight's kappa and tilt-regime evidence, which no fixes.csv column holds), one JSON
+    line, flushed before the fix's row. `--resume` reads it back so the flight goes on as if
+    never stopped; without it (deleted, or another mapdb) they restart from the calibrated
+    values. The file appears only once something is learned; a fresh run removes an old one."""
+
+    def __init__(self, fixes_path: Path, resume: bool = False) -> None:
+        self.path = learned_path(fixes_path)
+        self.seen: dict[str, dict] = {}
+        self._f = None
+        if not resume:
+            self.path.unlink(missing_ok=True)
+        elif self.path.is_file():
+            self.seen = self._read()
+
+    def _read(self) -> dict[str, dict]:
+        out = {}
+        data = self.path.read_bytes()
+        if not data.endswith(b"\n"):  # a line cut by a kill: its frame's row is not kept either
+            data = data[:data.rfind(b"\n") + 1]
+            with open(self.path, "r+b") as f:
+                f.truncate(len(data))
+        for line in data.decode("utf-8", errors="replace").splitlines():
+            try:
+                rec = json.loads(line)
+                out[str(rec["image"])] = dict(rec["learned"])
+            except (ValueError, KeyError, TypeError):
+                continue  # a damaged line: that fix's evidence is lost, not the flight
+        return out
+
+    def get(self, image: str) -> Optional[dict]:
+        return self.seen.get(image)
+
+    def write(self, image: str, learned: Optional[dict]) -> None:
+        if not learned:
+            return
+        if self._f is None:
+            self._f = open(self.path, "a", encoding="utf-8")
+        self._f.write(json.dumps({"image": image, "learned": learned}) + "\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        if self._f is not None and not self._f.closed:
+            self._f.close()
+
+    def __enter__(self) -> "LearnedLog":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 # -- the filtered track ----------------------------------------------------------------------
 TRACK_COLUMNS = ["image", "t", "state", "x", "y", "lat", "lon", "vx_mps", "vy_mps", "sigma_e_m",
                  "sigma_n_m", "cov_en_m2"]

@@ -585,14 +585,32 @@ class CameraSolver:
         self.kappa.reset()
         self._pending = self._pending_tilt = None
 
-    def observe(self, name: str, ok: bool) -> None:
+    def observe(self, name: str, ok: bool) -> Optional[dict]:
         """A frame's outcome: the tilt regimes and the flight's kappa learn from its pose only
-        when it is an `ok` fix (a refused or inconsistent one may be a false match)."""
+        when it is an `ok` fix (a refused or inconsistent one may be a false match). Returns
+        what was learned (JSON-able, for `relearn` when a query resumes), or None."""
+        learned = {}
         if self._pending is not None and self._pending[0] == name and ok:
-            self.tilt.learn(self._pending[1])
+            learned["tilt"] = [float(v) for v in self.tilt.clipped(self._pending[1])]
         if self._pending_tilt is not None and self._pending_tilt[0] == name and ok:
-            self.kappa.add(*self._pending_tilt[1:])
+            _, d, cov, sigma = self._pending_tilt
+            v = [float(d[0]), float(d[1]), float(cov[0, 0]), float(cov[0, 1]),
+                 float(cov[1, 1]), float(sigma)]
+            if all(math.isfinite(x) for x in v):  # KappaMemory ignores the others too
+                learned["kappa"] = v
         self._pending = self._pending_tilt = None
+        if learned:
+            self.relearn(learned)
+        return learned or None
+
+    def relearn(self, learned: dict) -> None:
+        """Learn again what `observe` returned for a fix (a resumed query's kept rows); floats
+        round-trip through JSON exactly, so the flight goes on as if never stopped."""
+        if "tilt" in learned and len(learned["tilt"]) == len(self.tilt.sigmas):
+            self.tilt.learn(np.asarray(learned["tilt"], np.float64))
+        if "kappa" in learned and len(learned["kappa"]) == 6:
+            d0, d1, c00, c01, c11, sigma = learned["kappa"]
+            self.kappa.add(np.array([d0, d1]), np.array([[c00, c01], [c01, c11]]), sigma)
 
     def correspondences(self, cand) -> tuple[np.ndarray, np.ndarray]:
         """The candidate's inliers as decoded-image pixels (N, 2; OpenCV convention) and map
