@@ -956,9 +956,12 @@ def train_sascm_cmd(sources, output, val_sources, steps, minutes, seed, data_roo
               help="Warped training pairs.")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=1e-5, show_default=True)
 @click.option("--epoch-steps", type=click.IntRange(min=1), default=50, show_default=True)
+@click.option("--keep", type=click.Choice(["best", "last"]), default="best", show_default=True,
+              help="Save the weights of the best validation NN accuracy (the official weights "
+                   "when no step beats them) or of the last step.")
 @clean_errors
 def train_fine_cmd(sources, output, val_sources, steps, minutes, seed, data_root, threads,
-                   overwrite, n_pairs, lr, epoch_steps):
+                   overwrite, n_pairs, lr, epoch_steps, keep):
     """Fine-tune XFeat (from the official weights) on synthetic warps of SOURCES.
 
     \b
@@ -972,13 +975,16 @@ def train_fine_cmd(sources, output, val_sources, steps, minutes, seed, data_root
 
     set_threads(threads)
     tc = fine.FineTrainConf(steps=steps or 200, minutes=minutes, lr=lr, epoch_steps=epoch_steps,
-                            seed=seed)
+                            seed=seed, keep=keep)
     rec = train_fine(sources, output, val_sources, n_pairs=n_pairs, train_conf=tc,
                      data_root=data_root, overwrite=overwrite, command=sys.argv)
     click.echo(f"{output}: {rec['steps']} steps in {rec['train_seconds']:.0f} s")
     if rec["epochs"] and rec["epochs"][-1].get("val"):
         click.echo(f"  val first: {json.dumps(rec['epochs'][0]['val'])}")
         click.echo(f"  val last:  {json.dumps(rec['epochs'][-1]['val'])}")
+        kept = [e for e in rec["epochs"] if e.get("kept")]
+        if kept:
+            click.echo(f"  kept step {kept[0]['step']}: {json.dumps(kept[0]['val'])}")
 
 
 if __name__ == "__main__":

@@ -177,6 +177,25 @@ def test_cli_train_sascm_records_the_run_and_the_head_loads(make_geotiff, tmp_pa
     assert len(list((tmp_path / "cache").glob("pairs-*.npz"))) == 2
 
 
+def test_cli_train_fine_keeps_a_validated_step_and_the_weights_load(make_geotiff, tmp_path):
+    from mapdb.models import xfeat
+
+    early, late = _two_dates(make_geotiff, (512, 512))
+    out = tmp_path / "fine.pt"
+    res = CliRunner().invoke(main, ["train", "fine", str(early), str(late), "-o", str(out),
+                                    "--val", str(early), "--val", str(late), "--steps", "2",
+                                    "--pairs", "2", "--epoch-steps", "1", "--threads", "1"])
+    assert res.exit_code == 0, res.output
+    rec = json.loads((tmp_path / "fine.pt.run.json").read_text())
+    assert [e["step"] for e in rec["epochs"]] == [0, 1, 2]
+    kept = [e for e in rec["epochs"] if e["kept"]]
+    accs = [e["val"]["nn_accuracy"] for e in rec["epochs"]]
+    assert len(kept) == 1 and kept[0]["val"]["nn_accuracy"] == max(accs)
+    assert rec["kept_step"] == kept[0]["step"] and f"kept step {rec['kept_step']}" in res.output
+    model = xfeat.load(pretrained=False)
+    model.load_state_dict(torch.load(out, weights_only=True))  # strict: an XFeat state dict
+
+
 def test_cli_train_sascm_refuses_one_date(make_geotiff, tmp_path):
     early, _ = _two_dates(make_geotiff, (256, 256))
     res = CliRunner().invoke(main, ["train", "sascm", str(early), "-o", str(tmp_path / "h.pt")])
@@ -213,11 +232,51 @@ def test_fine_tiny_training_lowers_the_loss():
     img = texture(192, 192, seed=7)
     pair = [fine.warp_pair(img, img, rng, conf)]
     before = fine.evaluate(model, pair)["desc_loss"]
-    fine.train(model, pair * 6, pair, fine.FineTrainConf(steps=6, lr=1e-3, epoch_steps=6))
+    fine.train(model, pair * 6, pair,
+               fine.FineTrainConf(steps=6, lr=1e-3, epoch_steps=6, keep="last"))
     after = fine.evaluate(model, pair)["desc_loss"]
     assert after < before, (before, after)
     # only the descriptor trunk and reliability head moved; the keypoint head is frozen
     assert not any(p.requires_grad for p in model.parameters())
+
+
+def test_fine_training_keeps_the_best_validated_weights():
+    from mapdb.models import xfeat
+    from tests.conftest import texture
+
+    torch.manual_seed(0)
+    model = xfeat.load(pretrained=False)
+    rng = np.random.default_rng(1)
+    conf = fine.WarpConf(out_px=128, crop_px=192)
+    train = [fine.warp_pair(texture(192, 192, seed=s), texture(192, 192, seed=s), rng, conf)
+             for s in (1, 2)]
+    val = [fine.warp_pair(texture(192, 192, seed=9), texture(192, 192, seed=9), rng, conf)]
+    entries = fine.train(model, train * 3, val,
+                         fine.FineTrainConf(steps=8, lr=3e-3, epoch_steps=2))
+    kept = [e for e in entries if e["kept"]]
+    assert len(kept) == 1
+    accs = [e["val"]["nn_accuracy"] for e in entries]
+    assert kept[0]["val"]["nn_accuracy"] == max(accs)
+    assert kept[0]["step"] == entries[accs.index(max(accs))]["step"]  # the first at the best
+    # the model holds those weights: its validation is the kept entry's, to the digit
+    assert fine.evaluate(model, val) == pytest.approx(kept[0]["val"])
+
+
+def test_best_keeps_the_parameters_of_the_best_score():
+    from mapdb.train.loop import Best
+
+    m = torch.nn.Linear(2, 1)
+    best = Best()
+    for step, score in enumerate([0.5, float("nan"), 0.7, None, 0.6]):
+        with torch.no_grad():
+            m.weight.fill_(step)
+        best.offer(step, score, m)
+    best.restore(m)
+    assert best.step == 2 and best.score == 0.7 and m.weight[0, 0].item() == 2.0
+    low = Best(higher_is_better=False)
+    for step, score in enumerate([3.0, 1.0, 2.0]):
+        low.offer(step, score, m)
+    assert low.step == 1
 
 
 def test_query_loads_fine_weights_through_the_registry(tmp_path):

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from mapdb.train import pairs as pairs_mod
-from mapdb.train.loop import emit, optimise
+from mapdb.train.loop import Best, emit, optimise
 
 logger = logging.getLogger(__name__)
 
@@ -174,6 +174,11 @@ class FineTrainConf:
     lr: float = 1e-5  # small: the official weights are already good
     epoch_steps: int = 50
     seed: int = 0
+    keep: str = "best"  # "best": the weights at the best validation NN accuracy; "last"
+
+    def __post_init__(self) -> None:
+        if self.keep not in ("best", "last"):
+            raise ValueError(f"keep={self.keep!r}: valid values are 'best', 'last'")
 
 
 def make_pairs(crops: list, n: int, conf: WarpConf, rng) -> list:
@@ -210,7 +215,10 @@ def trainable(model) -> list:
 def train(model, train_pairs: list, val_pairs: list, conf: FineTrainConf,
           log: Optional[Callable[[dict], None]] = None) -> list[dict]:
     """Adam on the pair loss, one pair per step (cycled in a seeded order); BatchNorm stays in
-    eval mode. Logs (and passes to `log`) the mean loss and `evaluate` every epoch_steps."""
+    eval mode. Logs (and passes to `log`) the mean loss and `evaluate` every epoch_steps. With
+    validation pairs and `conf.keep == "best"` the model ends with the weights of the best
+    validation NN accuracy (step 0, the official weights, included); the log entry of that step
+    says `"kept": true`."""
     torch.manual_seed(conf.seed)
     rng = np.random.default_rng(conf.seed)
     model.eval()
@@ -219,11 +227,14 @@ def train(model, train_pairs: list, val_pairs: list, conf: FineTrainConf,
     opt = torch.optim.Adam(trainable(model), lr=conf.lr)
     t0 = time.perf_counter()
     entries: list[dict] = []
+    best = Best()
 
     def record(step: int, losses: list) -> None:
         e = {"step": step, "seconds": round(time.perf_counter() - t0, 1),
              "train_loss": float(np.mean(losses)) if losses else None,
              "val": evaluate(model, val_pairs) if val_pairs else None}
+        if e["val"] is not None and conf.keep == "best":
+            e["best"] = best.offer(step, e["val"]["nn_accuracy"], model)
         emit(entries, e, log)
 
     record(0, [])
@@ -240,6 +251,12 @@ def train(model, train_pairs: list, val_pairs: list, conf: FineTrainConf,
         return float(r["loss"].detach())
 
     optimise(one, record, conf.steps, conf.epoch_steps, conf.minutes, t0)
+    if best.state is not None:
+        best.restore(model)
+        for e in entries:
+            e["kept"] = e["step"] == best.step
+        logger.info("kept the weights of step %d (validation NN accuracy %.3f)", best.step,
+                    best.score)
     for p in model.parameters():
         p.requires_grad_(False)
     return entries

@@ -49,6 +49,31 @@ class Batches:
         return idx
 
 
+class Best:
+    """The model's parameters at its best validation score so far: a run keeps these, not the
+    last step's (a fine-tune's validation accuracy peaks early and falls while its loss goes
+    on falling). Scores that are None or NaN never count."""
+
+    def __init__(self, higher_is_better: bool = True) -> None:
+        self.sign = 1.0 if higher_is_better else -1.0
+        self.step: Optional[int] = None
+        self.score: Optional[float] = None
+        self.state: Optional[dict] = None
+
+    def offer(self, step: int, score: Optional[float], model) -> bool:
+        if score is None or score != score:
+            return False
+        if self.score is not None and self.sign * score <= self.sign * self.score:
+            return False
+        self.step, self.score = step, float(score)
+        self.state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        return True
+
+    def restore(self, model) -> None:
+        if self.state is not None:
+            model.load_state_dict(self.state)
+
+
 def emit(entries: list, e: dict, log: Optional[Callable[[dict], None]]) -> None:
     """Keep a log entry, write it to the logger and pass it on."""
     entries.append(e)

@@ -228,8 +228,9 @@ def train_fine(sources: Sequence[str], output: Path, val_sources: Sequence[str] 
     entries = fine.train(model, train_pairs, val_pairs, train_conf, log=log.add)
     output.parent.mkdir(parents=True, exist_ok=True)
     torch.save(model.state_dict(), output)
+    kept = next((e["step"] for e in entries if e.get("kept")), entries[-1]["step"])
     log.finish(train_seconds=round(time.perf_counter() - t1, 1), steps=entries[-1]["step"],
-               output=str(output))
+               kept_step=kept, output=str(output))
     return log.record
 
 
