@@ -21,7 +21,8 @@ What is fitted:
 - `pose_floor_m`: the warp also *moves* the map under a frame (a local displacement of up to a
   metre that no residual shows); the floor f is the smallest (in 0.1 m steps) for which the 95 %
   ellipses of cov + f^2 I hold 95 % of the camera positions, pooled over the flights with a
-  logged attitude (1 deg noise, trusted at 1 deg) and without one.
+  logged attitude (1 deg noise, trusted at 1 deg) and without one, run as the query runs by
+  default (with a log, each flight re-learns kappa from its fixes: learn_inflation).
 - Tilt regimes (`free_tilt_sigmas_deg` [3, 10], an option): flights without a logged attitude
   that bank like a fixed wing (up to 10 deg) or hold nadir like a gimbal (up to 1 deg), both
   seasons: the median position error with the regimes against the default single 3-degree nadir
@@ -193,11 +194,11 @@ def main(argv=None) -> dict:
     kappa_median = float(np.sqrt(np.median(d2) / 1.386))  # chi-square(2) median, for reference
     print(f"kappa = {kappa:.2f} (median-based {kappa_median:.2f}) from {len(d2)} poses",
           file=sys.stderr)
-    # 2. the floor, from the position ellipses with kappa, with and without a logged attitude
-    # kappa fixed as fitted (the query's learn_inflation would re-estimate it per flight from
-    # the logged attitude: the floor is fitted for the calibrated kappa it starts from)
+    # 2. the floor, from the position ellipses with kappa, with and without a logged attitude,
+    # as the query runs by default: kappa starts where fitted and, with a logged attitude, each
+    # flight re-estimates it from its fixes (learn_inflation)
     conf = {"pose_inflation": max(1.0, round(kappa, 1)), "pose_floor_m": 0.0,
-            "learn_inflation": False}
+            "learn_inflation": True}
     report = {"kappa": kappa, "kappa_median": kappa_median,
               "pose_inflation": conf["pose_inflation"], "n_poses": len(d2)}
     groups = {}

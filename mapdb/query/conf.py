@@ -89,7 +89,7 @@ class QueryConf(Conf):
     learn_inflation: bool = option(True, "with a logged attitude, the flight's fixes re-estimate "
                                    "pose_inflation from how far their images' own tilts stray "
                                    "from the log's (the map pair's misregistration; DESIGN)")
-    pose_floor_m: float = option(1.7, "1-sigma, metres, added east and north to every fix's "
+    pose_floor_m: float = option(1.5, "1-sigma, metres, added east and north to every fix's "
                                  "covariance: where the map itself is off (a displacement the "
                                  "matches cannot show); calibrated", min=0, max=1000)
     max_alt_err: float = option(0.3, "refuse a fix whose camera height differs from the logged "
