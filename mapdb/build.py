@@ -214,7 +214,6 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     this process); `chunk_tiles` candidates per Dask task. Returns the path of the finished pack.
     """
     from mapdb import extract, tiling
-    from mapdb.pack import PackWriter
 
     pack = Path(pack)
     inputs = [Path(p) for p in inputs]
@@ -260,13 +259,7 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
                 manifest["crs"])
 
     part = partial_path(pack)
-    try:
-        writer = PackWriter.open(part, manifest, tile_px=tile_px, global_dim=minfo["global_dim"],
-                                 dense_shape=(tile_px // minfo["dense_stride"],) * 2
-                                 + (minfo["dense_dim"],), fingerprint=fp,
-                                 height_grid=_grid(terrain_dem), dense_dtype=enc["dense_dtype"])
-    except OSError as exc:
-        raise write_error(exc, part) from None
+    writer = _open_writer(part, manifest, tile_px, minfo, fp, terrain_dem, enc)
     start = max(writer.last_candidate + 1, lo)
     if writer.committed:
         logger.warning("resuming %s: %d tiles already built", part, writer.committed)
@@ -274,7 +267,7 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
     source_valid_px = _source_valid_px(specs, mosaics)
     todo = specs[start:hi]
     bar = _progress(total=hi - lo, initial=start - lo, enabled=progress)
-    try:
+    with _writing(writer, part, bar):
         if session is not None:
             from mapdb import distributed
 
@@ -289,6 +282,30 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
             _build_inline(writer, model, todo, tiling.TileReader(mosaics, wcrs, gsds, tile_px),
                           min_valid, source_valid_px, batch_size, wcrs, device, enc, terrain_dem,
                           bar)
+    _finalize(writer, part, pack, manifest, index, lo, hi, min_valid)
+    return pack
+
+
+def _open_writer(part: Path, manifest: dict, tile_px: int, minfo: dict, fp: str, terrain_dem,
+                 enc: dict):
+    """The partial pack's writer: a new file, or the interrupted build's to resume."""
+    from mapdb.pack import PackWriter
+
+    try:
+        return PackWriter.open(part, manifest, tile_px=tile_px, global_dim=minfo["global_dim"],
+                               dense_shape=(tile_px // minfo["dense_stride"],) * 2
+                               + (minfo["dense_dim"],), fingerprint=fp,
+                               height_grid=_grid(terrain_dem), dense_dtype=enc["dense_dtype"])
+    except OSError as exc:
+        raise write_error(exc, part) from None
+
+
+@contextlib.contextmanager
+def _writing(writer, part: Path, bar):
+    """Tiles being written: on any failure the writer closes (its committed batches stay for a
+    resume), a full disk becomes one line naming the file; the progress bar always closes."""
+    try:
+        yield
     except OSError as exc:
         writer.close()
         raise write_error(exc, part) from None
@@ -297,9 +314,6 @@ def build_pack(inputs: Sequence[Path], pack: Path, *, crs: Optional[str] = None,
         raise
     finally:
         bar.close()
-
-    _finalize(writer, part, pack, manifest, index, lo, hi, min_valid)
-    return pack
 
 
 def _manifest(mosaics, wcrs, build_args: dict, minfo: dict, enc: dict, terrain_dem) -> dict:
