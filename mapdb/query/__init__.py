@@ -355,7 +355,8 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
     from mapdb import extract
     from mapdb import flight as flights
     from mapdb.outputs import check_not_inputs, check_outputs, write_error
-    from mapdb.query.output import LearnedLog, TrackWriter, utc_times, write_tracks
+    from mapdb.query.output import (LearnedLog, TrackWriter, learned_path, utc_times,
+                                    write_tracks)
     from mapdb.query.track import time_order
 
     conf = QueryConf.coerce(conf)  # a bad setting fails here, before any work
@@ -364,9 +365,11 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
     inputs = [Path(pack), Path(flight)] + [Path(opts[k]) for k in ("srt", "images", "camera")
                                            if opts.get(k)] + [conf.head, conf.weights]
     outputs = {"-o": fixes_path, "--geojson": geojson, "--kml": kml, "--gpx": gpx,
-               "--track": track}
-    # --resume keeps fixes.csv and the track and rewrites the GeoJSON / KML / GPX from all rows
-    check_outputs(outputs, inputs, overwrite=overwrite, keep=list(outputs) if resume else [])
+               "--track": track, "-o (learned)": learned_path(fixes_path)}
+    # --resume keeps fixes.csv and the track and rewrites the GeoJSON / KML / GPX from all rows;
+    # the learned evidence beside fixes.csv goes with it (kept on resume, else replaced)
+    check_outputs(outputs, inputs, overwrite=overwrite, keep=list(outputs) if resume else [],
+                  replace=["-o (learned)"])
     extract.set_threads(threads)
     frames = time_order(flights.read_flight(Path(flight), **opts), str(flight))
     check_not_inputs(outputs, [f.path for f in frames if f.path is not None],
