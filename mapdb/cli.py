@@ -959,9 +959,12 @@ def train_sascm_cmd(sources, output, val_sources, steps, minutes, seed, data_roo
 @click.option("--keep", type=click.Choice(["best", "last"]), default="best", show_default=True,
               help="Save the weights of the best validation NN accuracy (the official weights "
                    "when no step beats them) or of the last step.")
+@click.option("--train", "train_part", type=click.Choice(["all", "heads"]), default="all",
+              show_default=True, help="Train the whole network (but its keypoint head) or only "
+                                      "the descriptor and reliability heads over a frozen backbone.")
 @clean_errors
 def train_fine_cmd(sources, output, val_sources, steps, minutes, seed, data_root, threads,
-                   overwrite, n_pairs, lr, epoch_steps, keep):
+                   overwrite, n_pairs, lr, epoch_steps, keep, train_part):
     """Fine-tune XFeat (from the official weights) on synthetic warps of SOURCES.
 
     \b
@@ -975,7 +978,7 @@ def train_fine_cmd(sources, output, val_sources, steps, minutes, seed, data_root
 
     set_threads(threads)
     tc = fine.FineTrainConf(steps=steps or 200, minutes=minutes, lr=lr, epoch_steps=epoch_steps,
-                            seed=seed, keep=keep)
+                            seed=seed, keep=keep, train=train_part)
     rec = train_fine(sources, output, val_sources, n_pairs=n_pairs, train_conf=tc,
                      data_root=data_root, overwrite=overwrite, command=sys.argv)
     click.echo(f"{output}: {rec['steps']} steps in {rec['train_seconds']:.0f} s")

@@ -262,6 +262,24 @@ def test_fine_training_keeps_the_best_validated_weights():
     assert fine.evaluate(model, val) == pytest.approx(kept[0]["val"])
 
 
+def test_fine_training_of_the_heads_leaves_the_backbone_as_it_was():
+    from mapdb.models import xfeat
+    from tests.conftest import texture
+
+    torch.manual_seed(0)
+    model = xfeat.load(pretrained=False)
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    rng = np.random.default_rng(2)
+    conf = fine.WarpConf(out_px=128, crop_px=192)
+    pair = [fine.warp_pair(texture(192, 192, seed=4), texture(192, 192, seed=4), rng, conf)]
+    fine.train(model, pair * 3, [], fine.FineTrainConf(steps=3, lr=1e-3, train="heads"))
+    moved = {n.split(".")[0] for n, p in model.named_parameters()
+             if not torch.equal(p, before[n])}
+    assert moved == {"block_fusion", "heatmap_head"}, moved
+    with pytest.raises(ValueError, match="'all', 'heads'"):
+        fine.FineTrainConf(train="backbone")
+
+
 def test_best_keeps_the_parameters_of_the_best_score():
     from mapdb.train.loop import Best
 

@@ -175,10 +175,13 @@ class FineTrainConf:
     epoch_steps: int = 50
     seed: int = 0
     keep: str = "best"  # "best": the weights at the best validation NN accuracy; "last"
+    train: str = "all"  # "all" (but the keypoint head and fine MLP) or "heads" (`learns`)
 
     def __post_init__(self) -> None:
         if self.keep not in ("best", "last"):
             raise ValueError(f"keep={self.keep!r}: valid values are 'best', 'last'")
+        if self.train not in ("all", "heads"):
+            raise ValueError(f"train={self.train!r}: valid values are 'all', 'heads'")
 
 
 def make_pairs(crops: list, n: int, conf: WarpConf, rng) -> list:
@@ -206,10 +209,21 @@ def evaluate(model, val: list) -> dict:
             "desc_loss": float(np.mean(losses)) if losses else float("nan")}
 
 
-def trainable(model) -> list:
-    """Every parameter but the keypoint head's (no teacher for it here) and the fine MLP's."""
-    return [p for n, p in model.named_parameters()
-            if not n.startswith(("keypoint_head", "fine_matcher"))]
+FROZEN = ("keypoint_head", "fine_matcher")  # no teacher here for either
+HEADS = ("block_fusion", "heatmap_head")  # what `train="heads"` trains: descriptors, reliability
+
+
+def learns(name: str, train: str = "all") -> bool:
+    """Whether parameter `name` is trained: every one but the keypoint head's and the fine
+    MLP's (`train="all"`), or only the descriptor fusion and reliability heads over a frozen
+    backbone (`"heads"`)."""
+    if name.startswith(FROZEN):
+        return False
+    return train == "all" or name.startswith(HEADS)
+
+
+def trainable(model, train: str = "all") -> list:
+    return [p for n, p in model.named_parameters() if learns(n, train)]
 
 
 def train(model, train_pairs: list, val_pairs: list, conf: FineTrainConf,
@@ -223,8 +237,8 @@ def train(model, train_pairs: list, val_pairs: list, conf: FineTrainConf,
     rng = np.random.default_rng(conf.seed)
     model.eval()
     for n, p in model.named_parameters():
-        p.requires_grad_(not n.startswith(("keypoint_head", "fine_matcher")))
-    opt = torch.optim.Adam(trainable(model), lr=conf.lr)
+        p.requires_grad_(learns(n, conf.train))
+    opt = torch.optim.Adam(trainable(model, conf.train), lr=conf.lr)
     t0 = time.perf_counter()
     entries: list[dict] = []
     best = Best()
