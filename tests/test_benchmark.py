@@ -78,7 +78,8 @@ def test_one_method_one_benchmark(bench, make_geotiff, tmp_path):
     assert per["n_frames"] == 3 and per["n_missing"] == 0
     assert 0.0 <= per["sr_all"] <= 1.0
     fixes = Path(per["fixes"])
-    assert fixes.parent == work / "tiny" / "fixes" / "mapdb-full--top-1"
+    # beside the report that cites them, so a later run's other frames cannot rewrite them
+    assert fixes.parent == out / "fixes" / "tiny" / "mapdb-full--top-1"
     assert len(fixes.read_text().strip().splitlines()) == 4  # header + 3 frames
 
     md = (out / "results.md").read_text()

@@ -439,10 +439,13 @@ def _read(flight: Path) -> list:
 
 def run_benchmark(bench: Benchmark, methods: Sequence[str], workdir: Path, *,
                   threads: Optional[int] = None, device: str = "cpu",
-                  log: Callable[[str], None] = print, data: Path = DEFAULT_DATA) -> dict:
-    """Pack, flights and every method of one benchmark; a failing method is recorded, not raised."""
+                  log: Callable[[str], None] = print, data: Path = DEFAULT_DATA,
+                  fixes_dir: Optional[Path] = None) -> dict:
+    """Pack, flights and every method of one benchmark; a failing method is recorded, not raised.
+    The fixes go to `fixes_dir`/METHOD/FLIGHT.csv (default: the workdir's, which the next run
+    with other frames rewrites; `main` keeps them under the report's folder)."""
     log(f"[{bench.name}] {bench.description}")
-    bdir = workdir / bench.name
+    fixes_dir = fixes_dir if fixes_dir is not None else workdir / bench.name / "fixes"
     by_name = {f.name: f for f in bench.flights}
     pack = ensure_pack(bench, workdir, threads, device, log, data)
     flights: dict[str, tuple[Path, list, Optional[set]]] = {}
@@ -472,7 +475,7 @@ def run_benchmark(bench: Benchmark, methods: Sequence[str], workdir: Path, *,
         if not mine:
             continue
         try:
-            r = run_method(pack, mine, conf, bdir / "fixes" / _slug(name), device=device)
+            r = run_method(pack, mine, conf, fixes_dir / _slug(name), device=device)
         except Exception as exc:  # keep the other methods' results; the report says what failed
             log(f"  {name}: FAILED {type(exc).__name__}: {exc}")
             traceback.print_exc(file=sys.stderr)
@@ -764,9 +767,9 @@ def run_suite(benchmarks: Sequence[Benchmark], methods: Sequence[str], workdir: 
             log(f"skip {msg}")
             skipped.append(msg)
             continue
-        report["benchmarks"][bench.name] = run_benchmark(bench, runnable, workdir,
-                                                         threads=threads, device=device, log=log,
-                                                         data=data)
+        report["benchmarks"][bench.name] = run_benchmark(
+            bench, runnable, workdir, threads=threads, device=device, log=log, data=data,
+            fixes_dir=out_dir / "fixes" / bench.name)  # beside the report that cites them
     report["meta"] = dict(command=command, date=started, wall_s=round(time.perf_counter() - t0, 1),
                           frames=frames, quick=quick, methods=list(runnable), workdir=str(workdir),
                           machine=machine, method_conf={n: METHODS[n][1] for n in runnable})
