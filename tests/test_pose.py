@@ -210,6 +210,29 @@ def test_the_solver_learns_only_from_ok_fixes():
     assert solver.tilt.belief()[3.0] == pytest.approx(1 / 2)
 
 
+def test_what_the_solver_learned_relearns_to_the_same_state():
+    import json
+    from types import SimpleNamespace
+
+    from mapdb.query.conf import QueryConf
+
+    conf = QueryConf.from_dict({"free_tilt_sigmas_deg": [3, 10]})
+    live, again = (pose.CameraSolver(SimpleNamespace(levels=[0.5], tile_px=512), None, conf)
+                   for _ in range(2))
+    saved = []
+    for i, z in enumerate(([0.0, -2.5], [-np.inf, 0.0], [0.0, -9.0])):  # regime evidence
+        live._pending = (f"{i}.jpg", np.array(z))
+        live._pending_tilt = (f"{i}.jpg", np.array([0.3 * i, -0.1]),
+                              np.array([[0.02, 0.001], [0.001, 0.03]]), 0.5)
+        saved.append(json.loads(json.dumps(live.observe(f"{i}.jpg", ok=True))))
+    assert all(set(s) == {"tilt", "kappa"} for s in saved)
+    for s in saved:  # a resumed query: the kept rows' lines, through JSON
+        again.relearn(s)
+    assert np.array_equal(again.tilt.log_belief, live.tilt.log_belief)
+    assert np.array_equal(again.kappa.loglik, live.kappa.loglik) and again.kappa.n == 3
+    assert live.observe("3.jpg", ok=True) is None  # nothing pending: nothing learned
+
+
 def test_a_log_that_states_its_attitude_accuracy_is_trusted_that_much():
     from pathlib import Path
     from types import SimpleNamespace

@@ -485,6 +485,15 @@ def test_resume_goes_on_with_what_the_flight_learned(scene, tmp_path):
     assert learned_path(cut).read_text() == learned_path(whole).read_text()
 
 
+def test_a_folder_as_fixes_path_is_one_clean_line(scene, tmp_path, monkeypatch):
+    pack, flight, _ = scene
+    monkeypatch.chdir(tmp_path)
+    for out in (".", str(tmp_path)):
+        res = run("query", pack, flight, "-o", out)
+        assert res.exit_code == 1 and "is a folder" in res.output, res.output
+        assert "Traceback" not in res.output
+
+
 def test_sigterm_mid_query_keeps_the_rows_written(scene, tmp_path):
     import os
     import signal

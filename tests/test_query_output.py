@@ -101,21 +101,32 @@ def test_fixes_schema_matches_the_writer(tmp_path):
 
 
 def test_learned_log_round_trips_and_survives_a_kill(tmp_path):
+    import dataclasses
+    import json
+
     from mapdb.query.output import LearnedLog, learned_path
 
     fixes = tmp_path / "fixes.csv"
     path = learned_path(fixes)
+    a, b, c, d = ok(1), ok(2), ok(3), ok(4)
     with LearnedLog(fixes) as log:
-        log.write("a.jpg", None)  # nothing learned: no line, no file
+        log.write(a, None)  # nothing learned: no line, no file
         assert not path.exists()
-        log.write("a.jpg", {"kappa": [0.1, -0.2, 1e-3, 2e-5, 3e-3, 0.5]})
-        log.write("b.jpg", {"tilt": [0.0, -3.0]})
+        log.write(a, {"kappa": [0.1, -0.2, 1e-3, 2e-5, 3e-3, 0.5]})
+        log.write(b, {"tilt": [0.0, -3.0]})
+        log.write(c, {"tilt": [0.0, -1.0]})
+        log.write(d, {"tilt": [0.0, -2.0]})
     with open(path, "a") as f:
-        f.write('not json\n{"image": "c.jpg", "learned": {"tilt": [0')  # damaged, then torn
-    with LearnedLog(fixes, resume=True) as log:
-        assert log.get("a.jpg") == {"kappa": [0.1, -0.2, 1e-3, 2e-5, 3e-3, 0.5]}  # exact floats
-        assert log.get("b.jpg") == {"tilt": [0.0, -3.0]} and log.get("c.jpg") is None
-        log.write("c.jpg", {"tilt": [-1.0, 0.0]})
-    assert path.read_text().endswith('"c.jpg", "learned": {"tilt": [-1.0, 0.0]}}\n')
+        f.write('not json\n{"image": "x", "row": [], "learned": {"kappa": ["a"]}}\n'
+                '{"image": "f5.jpg", "learned": {"tilt": [0')  # damaged, wrong values, torn
+    moved = dataclasses.replace(c, x=c.x + 1.0)  # c's row is not the one its line was written for
+    with LearnedLog(fixes, resume=True, kept=[a, b, moved]) as log:
+        assert log.get(a.image) == {"kappa": [0.1, -0.2, 1e-3, 2e-5, 3e-3, 0.5]}  # exact floats
+        assert log.get(b.image) == {"tilt": [0.0, -3.0]}
+        assert log.get(c.image) is None and log.get(d.image) is None  # stale, or not kept
+        log.write(d, {"tilt": [-1.0, 0.0]})
+    # the resume rewrote the file: the kept rows' lines, then the new one
+    assert [json.loads(ln)["image"] for ln in path.read_text().splitlines()] == \
+        [a.image, b.image, d.image]
     LearnedLog(fixes).close()  # a fresh run: the old flight's evidence is gone
     assert not path.exists()

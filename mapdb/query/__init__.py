@@ -130,6 +130,7 @@ class Localizer:
         flight. The pack's caches stay."""
         self.flight.reset()
         self.solver.new_flight()
+        self.last_learned = None
 
     def observe(self, frame: Frame, fix: Fix, learned: Optional[dict] = None) -> Optional[dict]:
         """Learn from a fix of this flight (made now, or read back when a query resumes, with
@@ -381,7 +382,8 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
     try:
         with FixWriter(fixes_path, profile, resume=resume) as writer, \
                 TrackWriter(track, loc.pack.crs, resume=resume) as tracker, \
-                LearnedLog(fixes_path, resume=resume and bool(writer.done)) as learned:
+                LearnedLog(fixes_path, resume=resume and bool(writer.done),
+                           kept=[f for f in writer.rows if f.ok]) as learned:
             if writer.done:
                 logger.info("%s: resuming after %d frames", fixes_path, len(writer.done))
                 if not learned.seen and any(f.ok for f in writer.rows):
@@ -397,7 +399,7 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
                     fix = loc.localize(frame)
                     if not fix.ok:
                         logger.info("%s: %s %s", frame.name, fix.status, fix.message)
-                    learned.write(frame.name, loc.last_learned)
+                    learned.write(fix, loc.last_learned)
                     writer.write(fix)
                     tracker.write(frame.name, loc.flight)
                     run += 1

@@ -144,7 +144,24 @@ def write_fixes(fixes: Iterable[Fix], path: Path, profile: bool = False) -> None
 
 # -- what the flight learned ------------------------------------------------------------------
 def learned_path(fixes_path: Path) -> Path:
-    return Path(fixes_path).with_name(Path(fixes_path).name + ".learned.jsonl")
+    p = Path(fixes_path)
+    return p.parent / f"{p.name}.learned.jsonl"  # (a folder given as -o is refused elsewhere)
+
+
+def _row_key(fix: Fix) -> list[str]:
+    """What ties a learned line to its fixes.csv row: image, status and position as written."""
+    return fix_row(fix)[:6]
+
+
+def _valid(learned) -> bool:
+    def floats(v, n=None):
+        return isinstance(v, list) and (n is None or len(v) == n) and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+            for x in v)
+
+    return isinstance(learned, dict) and bool(learned) and set(learned) <= {"kappa", "tilt"} \
+        and ("kappa" not in learned or floats(learned["kappa"], 6)) \
+        and ("tilt" not in learned or floats(learned["tilt"]))
 
 
 class LearnedLog:
@@ -152,41 +169,58 @@ class LearnedLog:
     (the flight's kappa and tilt-regime evidence, which no fixes.csv column holds), one JSON
     line, flushed before the fix's row. `--resume` reads it back so the flight goes on as if
     never stopped; without it (deleted, or another mapdb) they restart from the calibrated
-    values. The file appears only once something is learned; a fresh run removes an old one."""
+    values. Each line names its row (image, status, position as written), so a line whose row
+    is not the kept one (a frame re-run after a kill, a fixes.csv another run rewrote) is never
+    used, and a resume rewrites the file with the kept rows' lines only. The file appears only
+    once something is learned; a fresh run removes an old one."""
 
-    def __init__(self, fixes_path: Path, resume: bool = False) -> None:
+    def __init__(self, fixes_path: Path, resume: bool = False, kept: Iterable[Fix] = ()) -> None:
         self.path = learned_path(fixes_path)
         self.seen: dict[str, dict] = {}
         self._f = None
-        if not resume:
+        if resume and self.path.is_file():
+            lines = self._read()
+            keys = {}
+            for fix in kept:
+                got = lines.get(fix.image)
+                if got is not None and got[0] == _row_key(fix):
+                    self.seen[fix.image], keys[fix.image] = got[1], got[0]
+            self._rewrite(keys)
+        else:
             self.path.unlink(missing_ok=True)
-        elif self.path.is_file():
-            self.seen = self._read()
 
-    def _read(self) -> dict[str, dict]:
+    def _read(self) -> dict[str, tuple[list, dict]]:
         out = {}
-        data = self.path.read_bytes()
-        if not data.endswith(b"\n"):  # a line cut by a kill: its frame's row is not kept either
-            data = data[:data.rfind(b"\n") + 1]
-            with open(self.path, "r+b") as f:
-                f.truncate(len(data))
-        for line in data.decode("utf-8", errors="replace").splitlines():
-            try:
+        for line in self.path.read_text("utf-8", errors="replace").splitlines():
+            try:  # a damaged or torn line: that fix's evidence is lost, not the flight
                 rec = json.loads(line)
-                out[str(rec["image"])] = dict(rec["learned"])
+                if _valid(rec["learned"]) and isinstance(rec["row"], list):
+                    out[str(rec["image"])] = ([str(v) for v in rec["row"]], rec["learned"])
             except (ValueError, KeyError, TypeError):
-                continue  # a damaged line: that fix's evidence is lost, not the flight
+                continue
         return out
+
+    def _rewrite(self, keys: dict) -> None:
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "w", encoding="utf-8") as f:
+            for image, learned in self.seen.items():
+                f.write(self._line(image, keys[image], learned))
+        tmp.replace(self.path)
+
+    @staticmethod
+    def _line(image: str, row: list, learned: dict) -> str:
+        return json.dumps({"image": image, "row": row, "learned": learned}) + "\n"
 
     def get(self, image: str) -> Optional[dict]:
         return self.seen.get(image)
 
-    def write(self, image: str, learned: Optional[dict]) -> None:
+    def write(self, fix: Fix, learned: Optional[dict]) -> None:
+        """The evidence of `fix`, before its row is written."""
         if not learned:
             return
         if self._f is None:
             self._f = open(self.path, "a", encoding="utf-8")
-        self._f.write(json.dumps({"image": image, "learned": learned}) + "\n")
+        self._f.write(self._line(fix.image, _row_key(fix), learned))
         self._f.flush()
 
     def close(self) -> None:
