@@ -958,10 +958,11 @@ def train_sascm_cmd(sources, output, val_sources, steps, minutes, seed, data_roo
 @click.option("--epoch-steps", type=click.IntRange(min=1), default=50, show_default=True)
 @click.option("--keep", type=click.Choice(["best", "last"]), default="best", show_default=True,
               help="Save the weights of the best validation NN accuracy (the official weights "
-                   "when no step beats them) or of the last step.")
+                   "when no step beats them; the last step's without --val) or of the last step.")
 @click.option("--train", "train_part", type=click.Choice(["all", "heads"]), default="all",
-              show_default=True, help="Train the whole network (but its keypoint head) or only "
-                                      "the descriptor and reliability heads over a frozen backbone.")
+              show_default=True, help="Train the whole network (but its keypoint head and fine "
+                                      "MLP) or only the descriptor and reliability heads over a "
+                                      "frozen backbone.")
 @clean_errors
 def train_fine_cmd(sources, output, val_sources, steps, minutes, seed, data_root, threads,
                    overwrite, n_pairs, lr, epoch_steps, keep, train_part):

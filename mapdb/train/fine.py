@@ -265,6 +265,8 @@ def train(model, train_pairs: list, val_pairs: list, conf: FineTrainConf,
         return float(r["loss"].detach())
 
     optimise(one, record, conf.steps, conf.epoch_steps, conf.minutes, t0)
+    if conf.keep == "best" and best.state is None:
+        logger.warning("no validation accuracy to pick a step by (give --val): kept the last step")
     if best.state is not None:
         best.restore(model)
         for e in entries:
