@@ -100,22 +100,31 @@ def main(argv=None) -> dict:
     ap.add_argument("--workdir", type=Path, default=WORK)
     ap.add_argument("--threads", type=int, default=None)
     args = ap.parse_args(argv)
-
-    from pyproj import Geod
-
-    from mapdb import extract, flight
-    from mapdb.build import build
-    from mapdb.demo import SAMPLE
-    from mapdb.query import Localizer
-    from mapdb.evaluate import reliability
-    from mapdb.query.confidence import FEATURES, features, fit
-    from mapdb.simulate import simulate
+    from mapdb import extract
 
     extract.set_threads(args.threads)
-    geod = Geod(ellps="WGS84")
     t0 = time.perf_counter()
-    root = args.workdir
-    root.mkdir(parents=True, exist_ok=True)
+    args.workdir.mkdir(parents=True, exist_ok=True)
+    # swept yaw hypotheses keep their doubled bar: the model sees which fixes were long shots
+    relaxed = {"min_inliers": RELAXED_INLIERS, "distinct_ratio": 1.0, "independent": True}
+    rows = samples(sample_packs(args.workdir), args.frames, args.workdir, relaxed)
+    model = fit_model(rows, relaxed)
+    model.update({
+        "command": "python tools/calibrate_confidence.py " + " ".join(argv or sys.argv[1:]),
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "seconds": round(time.perf_counter() - t0, 1),
+        "data": "bundled sample maps only (synthetic village, summer/autumn), simulated flights",
+    })
+    args.out.write_text(json.dumps(model, indent=1) + "\n")
+    print(json.dumps(model, indent=1))
+    return model
+
+
+def sample_packs(root: Path) -> dict:
+    """The sample maps' packs, each season whole and its western part only (built once)."""
+    from mapdb.build import build
+    from mapdb.demo import SAMPLE
+
     packs = {}
     for season in ("summer", "autumn"):
         for part, tif in (("", SAMPLE / f"sample_{season}.tif"),
@@ -125,10 +134,22 @@ def main(argv=None) -> dict:
             if not p.is_file():
                 build([tif], p, overwrite=True, progress=False)
             packs[part + season] = p
-    # swept yaw hypotheses keep their doubled bar: the model sees which fixes were long shots
-    relaxed = {"min_inliers": RELAXED_INLIERS, "distinct_ratio": 1.0, "independent": True}
+    return packs
+
+
+def samples(packs: dict, frames: int, root: Path, conf: dict) -> list[tuple]:
+    """(kind, features, within SUCCESS_M) of every accepted fix of the simulated flights."""
+    from pyproj import Geod
+
+    from mapdb import flight
+    from mapdb.demo import SAMPLE
+    from mapdb.query import Localizer
+    from mapdb.query.confidence import features
+    from mapdb.simulate import simulate
+
+    geod = Geod(ellps="WGS84")
     rows = []
-    for f in flights(args.frames, root, SAMPLE):
+    for f in flights(frames, root, SAMPLE):
         key = hashlib.sha256(json.dumps(f["sim"], sort_keys=True, default=str).encode()
                              ).hexdigest()[:8]
         d = root / "flights" / f"{f['name']}-{f['pack']}-{key}"  # new settings, new rendering
@@ -136,7 +157,7 @@ def main(argv=None) -> dict:
             simulate(f["map"], d, overwrite=True, **f["sim"])
             (d / ".complete").write_text("ok\n")
         truth = {r["image"]: r for r in csv.DictReader(open(d / "flight.csv", newline=""))}
-        loc = Localizer(packs[f["pack"]], relaxed)
+        loc = Localizer(packs[f["pack"]], conf)
         for fr in flight.read_flight(d / "flight.csv"):
             fix = loc.localize(fr)
             if not fix.ok:
@@ -149,6 +170,15 @@ def main(argv=None) -> dict:
                          err < SUCCESS_M))
         print(f"{f['name']} ({f['kind']}): {len(rows)} samples so far, "
               f"{sum(not ok for _, _, ok in rows)} wrong", file=sys.stderr)
+    return rows
+
+
+def fit_model(rows: list[tuple], conf: dict) -> dict:
+    """The logistic place model of the samples (made with the query `conf`), outside ones
+    weighted to WRONG_SHARE."""
+    from mapdb.evaluate import reliability
+    from mapdb.query.confidence import FEATURES, fit
+
     kinds = np.array([k for k, _, _ in rows])
     x = np.array([v for _, v, _ in rows])
     y = np.array([ok for _, _, ok in rows], float)
@@ -156,22 +186,14 @@ def main(argv=None) -> dict:
     w = np.where(kinds == "outside", WRONG_SHARE / (1 - WRONG_SHARE) * n_in / max(n_out, 1), 1.0)
     coef = fit(x, y, w)
     p = 1 / (1 + np.exp(-(x @ coef)))
-    model = {
+    return {
         "features": list(FEATURES), "weights": [round(float(v), 6) for v in coef],
         "samples_inside": n_in, "samples_outside": n_out,
         "wrong_inside": int(((kinds == "inside") & (y == 0)).sum()),
         "wrong_outside": int(((kinds == "outside") & (y == 0)).sum()),
-        "wrong_share": WRONG_SHARE, "relaxed_conf": relaxed, "success_m": SUCCESS_M,
+        "wrong_share": WRONG_SHARE, "relaxed_conf": conf, "success_m": SUCCESS_M,
         "training_reliability": reliability(p, y.astype(bool)),
-        "command": "python tools/calibrate_confidence.py " + " ".join(argv or sys.argv[1:]),
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "seconds": round(time.perf_counter() - t0, 1),
-        "data": "bundled sample maps only (synthetic village, summer/autumn), simulated flights",
     }
-    args.out.write_text(json.dumps(model, indent=1) + "\n")
-    print(json.dumps(model, indent=1))
-    return model
-
 
 if __name__ == "__main__":
     main()
