@@ -167,6 +167,62 @@ def fit_floor(rows: list[dict], target: float = 0.95, step: float = 0.1,
     return top
 
 
+def fit_kappa(packs: dict, base: list) -> dict:
+    """1. kappa from poses without any attitude prior: the 95 % tilt ellipse must hold 95 % of
+    the tilts (the tails matter, not the median)."""
+    free = {"pose_inflation": 1.0, "free_tilt_sigmas_deg": [90.0], "pose_floor_m": 0.0}
+    d2 = []
+    for f, csv_path in base:
+        for r in collect(packs[f["pack"]], csv_path, free, with_attitude=False):
+            d2.append((r["droll"] / r["sroll"]) ** 2 + (r["dpitch"] / r["spitch"]) ** 2)
+    d2 = np.array(d2)
+    kappa = float(np.sqrt(np.quantile(d2, 0.95) / CHI2_95_2D))
+    kappa_median = float(np.sqrt(np.median(d2) / 1.386))  # chi-square(2) median, for reference
+    print(f"kappa = {kappa:.2f} (median-based {kappa_median:.2f}) from {len(d2)} poses",
+          file=sys.stderr)
+    return {"kappa": kappa, "kappa_median": kappa_median,
+            "pose_inflation": max(1.0, round(kappa, 1)), "n_poses": len(d2)}
+
+
+def fit_floor_report(packs: dict, base: list, conf: dict) -> dict:
+    """2. The floor over the pooled flights with and without a logged attitude, and each
+    group's coverage with and without it."""
+    groups = {}
+    for label, att in (("logged attitude (1 deg noise)", True), ("no attitude", False)):
+        groups[label] = []
+        for f, csv_path in base:
+            groups[label] += collect(packs[f["pack"]], csv_path, conf, with_attitude=att)
+    pooled = groups["logged attitude (1 deg noise)"] + groups["no attitude"]
+    floor = fit_floor(pooled)
+    out = {"pose_floor_m": floor,
+           "inside_95_by_floor": {f"{f:.1f}": coverage(pooled, f)["inside_95"]
+                                  for f in (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)}}
+    print(f"pose_floor_m = {floor}", file=sys.stderr)
+    for label, rows in groups.items():
+        out[label] = {**coverage(rows, floor), "inside_95_without_floor":
+                      coverage(rows)["inside_95"]}
+        print(f"{label}: {out[label]}", file=sys.stderr)
+    return out
+
+
+def compare_regimes(packs: dict, regime_runs: list, conf: dict, floor: float) -> dict:
+    """3. Per tilt-regime flight (no logged attitude): the regimes [3, 10] vs the 3-degree
+    nadir prior alone, and the regime the flight settled on. Reported, not fitted."""
+    regimes = {}
+    for f, csv_path in regime_runs:
+        row = {}
+        for label, extra in (("regimes [3, 10]", {"free_tilt_sigmas_deg": [3.0, 10.0]}),
+                             ("nadir 3 deg only", {"free_tilt_sigmas_deg": [3.0]})):
+            loc_conf = {**conf, "pose_floor_m": floor, **extra}
+            rows = collect(packs[f["pack"]], csv_path, loc_conf, with_attitude=False)
+            row[label] = coverage(rows, floor)
+            if label.startswith("regimes") and rows:
+                row["belief"] = rows[-1].get("belief")
+        regimes[f["name"]] = row
+        print(f"{f['name']}: {row}", file=sys.stderr)
+    return regimes
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -182,56 +238,16 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     packs, runs = ensure(args.workdir, args.frames)
     base = [(f, c) for f, c in runs if "regime" not in f]
-    # 1. kappa from poses without any attitude prior
-    free = {"pose_inflation": 1.0, "free_tilt_sigmas_deg": [90.0], "pose_floor_m": 0.0}
-    d2 = []
-    for f, csv_path in base:
-        for r in collect(packs[f["pack"]], csv_path, free, with_attitude=False):
-            d2.append((r["droll"] / r["sroll"]) ** 2 + (r["dpitch"] / r["spitch"]) ** 2)
-    d2 = np.array(d2)
-    # the 95 % tilt ellipse must hold 95 % of the tilts: the tails matter, not the median
-    kappa = float(np.sqrt(np.quantile(d2, 0.95) / CHI2_95_2D))
-    kappa_median = float(np.sqrt(np.median(d2) / 1.386))  # chi-square(2) median, for reference
-    print(f"kappa = {kappa:.2f} (median-based {kappa_median:.2f}) from {len(d2)} poses",
-          file=sys.stderr)
+    report = fit_kappa(packs, base)
     # 2. the floor, from the position ellipses with kappa, with and without a logged attitude,
     # as the query runs by default: kappa starts where fitted and, with a logged attitude, each
     # flight re-estimates it from its fixes (learn_inflation)
-    conf = {"pose_inflation": max(1.0, round(kappa, 1)), "pose_floor_m": 0.0,
+    conf = {"pose_inflation": report["pose_inflation"], "pose_floor_m": 0.0,
             "learn_inflation": True}
-    report = {"kappa": kappa, "kappa_median": kappa_median,
-              "pose_inflation": conf["pose_inflation"], "n_poses": len(d2)}
-    groups = {}
-    for label, att in (("logged attitude (1 deg noise)", True), ("no attitude", False)):
-        groups[label] = []
-        for f, csv_path in base:
-            groups[label] += collect(packs[f["pack"]], csv_path, conf, with_attitude=att)
-    floor = fit_floor(groups["logged attitude (1 deg noise)"] + groups["no attitude"])
-    report["pose_floor_m"] = floor
-    pooled = groups["logged attitude (1 deg noise)"] + groups["no attitude"]
-    report["inside_95_by_floor"] = {f"{f:.1f}": coverage(pooled, f)["inside_95"]
-                                    for f in (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)}
-    print(f"pose_floor_m = {floor}", file=sys.stderr)
-    for label, rows in groups.items():
-        report[label] = {**coverage(rows, floor), "inside_95_without_floor":
-                         coverage(rows)["inside_95"]}
-        print(f"{label}: {report[label]}", file=sys.stderr)
+    report.update(fit_floor_report(packs, base, conf))
     # 3. tilt regimes against the single nadir prior, on flights without a logged attitude
-    regimes = {}
-    for f, csv_path in runs:
-        if "regime" not in f:
-            continue
-        row = {}
-        for label, extra in (("regimes [3, 10]", {"free_tilt_sigmas_deg": [3.0, 10.0]}),
-                             ("nadir 3 deg only", {"free_tilt_sigmas_deg": [3.0]})):
-            loc_conf = {**conf, "pose_floor_m": floor, **extra}
-            rows = collect(packs[f["pack"]], csv_path, loc_conf, with_attitude=False)
-            row[label] = coverage(rows, floor)
-            if label.startswith("regimes") and rows:
-                row["belief"] = rows[-1].get("belief")
-        regimes[f["name"]] = row
-        print(f"{f['name']}: {row}", file=sys.stderr)
-    report["tilt regimes (no attitude)"] = regimes
+    report["tilt regimes (no attitude)"] = compare_regimes(
+        packs, [(f, c) for f, c in runs if "regime" in f], conf, report["pose_floor_m"])
     report["seconds"] = round(time.perf_counter() - t0, 1)
     report["command"] = "python tools/calibrate_pose.py " + " ".join(argv or sys.argv[1:])
     args.out.parent.mkdir(parents=True, exist_ok=True)
