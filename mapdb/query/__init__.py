@@ -387,8 +387,9 @@ def query(pack: Path, flight: Path, fixes_path: Path, *, geojson: Optional[Path]
             if writer.done:
                 logger.info("%s: resuming after %d frames", fixes_path, len(writer.done))
                 if not learned.seen and any(f.ok for f in writer.rows):
-                    logger.info("%s: not there; what the pose learned from the kept fixes "
-                                "(kappa, tilt regimes) restarts", learned.path)
+                    logger.info("%s: missing or not of these rows; what the pose learned "
+                                "from the kept fixes (kappa, tilt regimes) restarts",
+                                learned.path)
             done = {f.image: f for f in writer.rows}
             try:
                 for frame in _progress(frames, progress):
